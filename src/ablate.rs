@@ -1,0 +1,165 @@
+//! `xstereo ablate`: the paper's Table 1 as an experiment. Every row of METHOD.md's ablation table is
+//! an overlay in `configs/ablations/`; each is trained with the same seed and budget on the same data,
+//! evaluated on the same held-out data, and one table is written (Markdown and CSV).
+
+use crate::config::{Config, DataFormat};
+use crate::data::folder::FolderSource;
+use crate::data::pitts::PittsSource;
+use crate::eval::{eval_dense, eval_pitts};
+use crate::infer::Model;
+use crate::run::{train, TrainOptions};
+use anyhow::{bail, Context, Result};
+use std::path::{Path, PathBuf};
+use tch::Device;
+
+/// The rows in the paper's order, by overlay file stem.
+pub const ROWS: [(&str, &str); 5] = [
+    ("only_smn", "Only SMN"),
+    ("stn_smn", "STN + SMN"),
+    ("stnf_smn", "STN(F) + SMN"),
+    ("stnf_smn_aux_ori", "STN(F) + SMN(aux)(ori)"),
+    ("stnf_smn_aux", "STN(F) + SMN(aux) (full)"),
+];
+
+pub struct AblateOptions {
+    pub base: Option<PathBuf>,
+    pub overlays_dir: PathBuf,
+    pub sets: Vec<String>,
+    pub rows: Vec<String>,
+    pub eval_data: PathBuf,
+    pub eval_format: DataFormat,
+    pub out: PathBuf,
+    pub device: Device,
+    pub seed: u64,
+    pub quiet: bool,
+}
+
+pub struct RowResult {
+    pub name: String,
+    pub label: String,
+    /// (column name, value).
+    pub values: Vec<(String, f64)>,
+}
+
+/// Trains (or resumes, so a rerun only finishes what is missing) and evaluates every row.
+pub fn ablate(o: &AblateOptions) -> Result<Vec<RowResult>> {
+    let mut results = vec![];
+    let rows: Vec<(&str, &str)> = ROWS
+        .iter()
+        .copied()
+        .filter(|(n, _)| o.rows.is_empty() || o.rows.iter().any(|r| r == n))
+        .collect();
+    if rows.is_empty() {
+        bail!(
+            "--rows {:?}: none of the known rows {:?}",
+            o.rows,
+            ROWS.iter().map(|r| r.0).collect::<Vec<_>>()
+        );
+    }
+    for (name, label) in rows {
+        let overlay = o.overlays_dir.join(format!("{name}.toml"));
+        if !overlay.exists() {
+            bail!("ablation overlay {} does not exist", overlay.display());
+        }
+        let cfg = Config::load(o.base.as_deref(), &[&overlay], &o.sets)?;
+        let run_dir = o.out.join(name);
+        tracing::info!("ablation row {name} ({label}) -> {}", run_dir.display());
+        let ckpt = train(TrainOptions {
+            cfg,
+            run_dir: run_dir.clone(),
+            resume: true,
+            overwrite: false,
+            device: o.device,
+            seed: o.seed,
+            quiet: o.quiet,
+            max_steps: None,
+        })?;
+        let model = Model::load(&ckpt, o.device)?;
+        let values = evaluate(&model, &o.eval_data, o.eval_format)?;
+        std::fs::write(
+            run_dir.join("eval.json"),
+            serde_json::to_string_pretty(&values)?,
+        )?;
+        results.push(RowResult {
+            name: name.into(),
+            label: label.into(),
+            values,
+        });
+    }
+    write_tables(&o.out, &results)?;
+    Ok(results)
+}
+
+/// Evaluates a model: per-material RMSE and Mean on PittsStereo, or dense RMSE / EPE / bad-N.
+pub fn evaluate(model: &Model, data: &Path, format: DataFormat) -> Result<Vec<(String, f64)>> {
+    match format {
+        DataFormat::Pittsstereo => {
+            let src = PittsSource::open(data, None, true)?;
+            let r = eval_pitts(&src, |p| model.disparity_pair(p), || {})?;
+            let mut v: Vec<(String, f64)> = r.classes.iter().map(|c| (c.0.clone(), c.1)).collect();
+            v.push(("Mean".into(), r.mean));
+            v.push(("s/pair".into(), r.seconds_per_pair));
+            Ok(v)
+        }
+        DataFormat::Folder => {
+            let src = FolderSource::open(data)?;
+            let r = eval_dense(&src, |p| model.disparity_pair(p), || {})?;
+            let mut v = vec![];
+            for (n, m) in &r.scenes {
+                v.push((format!("{n} RMSE"), m.rmse));
+                v.push((format!("{n} bad-2"), m.bad2));
+            }
+            v.push(("mean RMSE".into(), r.mean.rmse));
+            v.push(("mean EPE".into(), r.mean.epe));
+            v.push(("mean bad-2".into(), r.mean.bad2));
+            v.push(("s/pair".into(), r.seconds_per_pair));
+            Ok(v)
+        }
+        f => bail!(
+            "ablate: evaluation data in format {f:?} is not supported (use folder or pittsstereo)"
+        ),
+    }
+}
+
+pub fn write_tables(out: &Path, rows: &[RowResult]) -> Result<()> {
+    let Some(first) = rows.first() else {
+        return Ok(());
+    };
+    let cols: Vec<&String> = first.values.iter().map(|v| &v.0).collect();
+    let mut md = format!(
+        "| Method | {} |\n|---|{}\n",
+        cols.iter()
+            .map(|c| c.as_str())
+            .collect::<Vec<_>>()
+            .join(" | "),
+        "---|".repeat(cols.len())
+    );
+    let mut csv = format!(
+        "row,method,{}\n",
+        cols.iter()
+            .map(|c| c.replace(',', ";"))
+            .collect::<Vec<_>>()
+            .join(",")
+    );
+    for r in rows {
+        let vals: Vec<String> = r
+            .values
+            .iter()
+            .map(|v| {
+                if v.1.is_nan() {
+                    "-".into()
+                } else {
+                    format!("{:.3}", v.1)
+                }
+            })
+            .collect();
+        md.push_str(&format!("| {} | {} |\n", r.label, vals.join(" | ")));
+        csv.push_str(&format!("{},{},{}\n", r.name, r.label, vals.join(",")));
+    }
+    std::fs::create_dir_all(out)?;
+    std::fs::write(out.join("ablation.md"), &md)
+        .with_context(|| format!("cannot write {}", out.join("ablation.md").display()))?;
+    std::fs::write(out.join("ablation.csv"), &csv)?;
+    println!("{md}");
+    Ok(())
+}

@@ -1,0 +1,203 @@
+//! `xstereo bench`: what a training iteration and an inference cost on this machine. The median
+//! seconds of each of the four steps and of a whole iteration (after warm-up iterations), the latency
+//! of one inference pair (translator + SMN + upsampling, as `infer` runs it), the time the trainer
+//! waited for data, and the peak resident memory, as one JSON line. `--what losses` times the warper
+//! and the SMN loss alone, forward and backward.
+
+use crate::config::Config;
+use crate::data::{loader::Loader, procedural::ProceduralSource, Prepare};
+use crate::device::device_name;
+use crate::losses::{smn_loss, SmnWeights};
+use crate::models::Disparities;
+use crate::train::{finest_pixels, predict, Trainer};
+use crate::warp::warp;
+use anyhow::Result;
+use std::sync::Arc;
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+
+fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// Peak resident set size of this process in MiB (Linux `VmHWM`), or NaN where unknown.
+pub fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map(|kb| kb / 1024.0)
+        .unwrap_or(f64::NAN)
+}
+
+fn sync(device: Device) {
+    if let Device::Cuda(i) = device {
+        tch::Cuda::synchronize(i as i64);
+    }
+}
+
+/// Times `iters` full iterations (all four steps) after `warm` untimed ones, and inference.
+pub fn bench_train(
+    cfg: &Config,
+    device: Device,
+    seed: u64,
+    warm: usize,
+    iters: usize,
+    threads: usize,
+) -> Result<serde_json::Value> {
+    let (w, h) = cfg.input_size();
+    let src = Arc::new(ProceduralSource::new(
+        cfg.data.procedural_count.max(cfg.train.batch),
+        seed,
+        cfg.data.width as usize,
+        cfg.data.height as usize,
+    ));
+    let mut loader = Loader::new(
+        src,
+        Prepare::from_config(cfg),
+        cfg.train.batch,
+        seed,
+        0,
+        cfg.data.workers,
+        cfg.data.prefetch,
+        false,
+    );
+    let mut trainer = Trainer::new(cfg, device, seed);
+    trainer.sync_timing = true;
+    let (mut it_s, mut steps): (Vec<f64>, [Vec<f64>; 4]) = (vec![], Default::default());
+    let mut wait_s = vec![];
+    for i in 0..warm + iters {
+        let waited0 = loader.waited;
+        let t0 = Instant::now();
+        let hb = loader.next_batch()?;
+        let (a, b) = hb.to_tensors(device);
+        let rep = trainer.train_step(&a, &b, false)?;
+        sync(device);
+        if i >= warm {
+            it_s.push(t0.elapsed().as_secs_f64());
+            wait_s.push((loader.waited - waited0).as_secs_f64());
+            for k in 0..4 {
+                steps[k].push(rep.step_s[k]);
+            }
+        }
+    }
+    drop(loader);
+    // Inference: one pair at the run size, as `infer` does it (translator where needed, SMN, upsampling).
+    let (rw, rh) = (cfg.data.width, cfg.data.height);
+    let a = Tensor::rand([1, 3, rh, rw], (Kind::Float, device)) * 2.0 - 1.0;
+    let b = Tensor::rand([1, 3, rh, rw], (Kind::Float, device)) * 2.0 - 1.0;
+    let mut inf = vec![];
+    for i in 0..warm + iters.max(3) {
+        let t0 = Instant::now();
+        let d = predict(&trainer.nets, cfg, &a, &b);
+        let px = tch::no_grad(|| finest_pixels(&d, rh, rw));
+        let _ = px.to_device(Device::Cpu);
+        if i >= warm {
+            inf.push(t0.elapsed().as_secs_f64());
+        }
+    }
+    let names = ["d", "g", "smn", "aux"];
+    let mut steps_obj = serde_json::Map::new();
+    for k in 0..4 {
+        steps_obj.insert(names[k].into(), serde_json::json!(median(&mut steps[k])));
+    }
+    Ok(serde_json::json!({
+        "iteration_s": median(&mut it_s),
+        "steps_s": steps_obj,
+        "infer_s": median(&mut inf),
+        "data_wait_s": median(&mut wait_s),
+        "peak_rss_mb": peak_rss_mb(),
+        "size": format!("{w}x{h}"),
+        "batch": cfg.train.batch,
+        "threads": threads,
+        "device": device_name(device),
+        "iters": iters,
+        "translator": cfg.model.translator,
+    }))
+}
+
+/// The warper and the SMN loss at `w` x `h`, batch `n`, forward and backward: median seconds.
+pub fn bench_losses(
+    device: Device,
+    n: i64,
+    w: i64,
+    h: i64,
+    iters: usize,
+    threads: usize,
+) -> serde_json::Value {
+    let opts = (Kind::Float, device);
+    let img = Tensor::rand([n, 3, h, w], opts).set_requires_grad(true);
+    let disp_px = (Tensor::rand([n, 1, h, w], opts) * 20.0).set_requires_grad(true);
+    let mut warp_f = vec![];
+    let mut warp_fb = vec![];
+    for i in 0..iters + 2 {
+        let t0 = Instant::now();
+        let (out, _) = tch::no_grad(|| warp(&img, &disp_px, -1.0));
+        let _ = out.sum(Kind::Float).double_value(&[]);
+        let tf = t0.elapsed().as_secs_f64();
+        let t0 = Instant::now();
+        let (out, _) = warp(&img, &disp_px, -1.0);
+        out.sum(Kind::Float).backward();
+        sync(device);
+        if i >= 2 {
+            warp_f.push(tf);
+            warp_fb.push(t0.elapsed().as_secs_f64());
+        }
+    }
+    // SMN loss on 4 scales of a 2-channel disparity pyramid (1/2 .. 1/16), images at full size.
+    let scales: Vec<Tensor> = (1..=4)
+        .map(|s| (Tensor::rand([n, 2, h >> s, w >> s], opts) * 0.05).set_requires_grad(true))
+        .collect();
+    let disp = Disparities {
+        scales: scales.iter().map(|t| t.shallow_clone()).collect(),
+    };
+    let (l, r) = (
+        Tensor::rand([n, 3, h, w], opts),
+        Tensor::rand([n, 3, h, w], opts),
+    );
+    let wt = SmnWeights {
+        alpha_ap: 1.0,
+        alpha_ds: 0.2,
+        alpha_lr: 0.1,
+        ssim_alpha: 0.9,
+        window: 5,
+        scales: 4,
+    };
+    let mut smn_f = vec![];
+    let mut smn_fb = vec![];
+    for i in 0..iters + 2 {
+        let t0 = Instant::now();
+        let v = tch::no_grad(|| smn_loss(&disp, &l, &r, &wt).total.double_value(&[]));
+        let tf = t0.elapsed().as_secs_f64();
+        let _ = v;
+        let t0 = Instant::now();
+        smn_loss(&disp, &l, &r, &wt).total.backward();
+        sync(device);
+        if i >= 2 {
+            smn_f.push(tf);
+            smn_fb.push(t0.elapsed().as_secs_f64());
+        }
+    }
+    serde_json::json!({
+        "warp_forward_s": median(&mut warp_f),
+        "warp_forward_backward_s": median(&mut warp_fb),
+        "smn_loss_forward_s": median(&mut smn_f),
+        "smn_loss_forward_backward_s": median(&mut smn_fb),
+        "size": format!("{w}x{h}"),
+        "batch": n,
+        "threads": threads,
+        "device": device_name(device),
+    })
+}

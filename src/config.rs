@@ -1,0 +1,423 @@
+//! Configuration: every hyper-parameter of the paper (Liang et al., AAAI 2019, "Implementation
+//! Details") as strict serde structs. Presets are TOML files in `configs/`; ablation overlays name only
+//! what changes. Files merge key by key (`--config base --overlay o.toml --set train.lr=1e-4`), and the
+//! merged tree is then parsed with `deny_unknown_fields`, so a misspelt key is an error naming it.
+//! The defaults below are the paper's values (see `configs/paper.toml` for where each comes from).
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Translator {
+    /// No spectral translation network (the "Only SMN" row).
+    None,
+    /// Plain CycleGAN: two full ResNet generators G_AB, G_BA ("STN + SMN").
+    Cyclegan,
+    /// F-cycleGAN: shared encoder F with decoders G_A, G_B (the paper's contribution).
+    Fcyclegan,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SmnInput {
+    /// left = [I_l, G_B(F(I_l))], right = [G_A(F(I_r)), I_r]: 12 channels in all.
+    Concat,
+    /// left = I_l, right = I_r: 6 channels.
+    Ori,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Supervision {
+    /// Fake NIR of the left view against the real NIR right view (the paper's best, "NIR only").
+    Nir,
+    /// Real VIS left against the fake VIS of the right view.
+    Vis,
+    /// Both spectra: the 6-channel concatenations against each other.
+    Both,
+    /// Raw VIS left against raw NIR right (Only SMN: no translation at all).
+    Cross,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DataFormat {
+    /// Procedural cross-spectral scenes made on the fly from a seed (the embedded default).
+    Procedural,
+    /// `<root>/<scene>/left.png`, `right.png`, optional `disp.pfm`.
+    Folder,
+    /// A list file of `left right [disp]` lines, paths relative to the list's folder.
+    List,
+    /// PittsStereo-RGBNIR: `lists/`, `data/<collection>/RGBResize`, `NIRResize`, `Keypoint`.
+    Pittsstereo,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    pub translator: Translator,
+    /// Channel multiplier of the STN and discriminators (1.0 = paper).
+    pub stn_width: f64,
+    /// Channel multiplier of the SMN (1.0 = paper).
+    pub smn_width: f64,
+    /// Residual blocks in the shared encoder F.
+    pub encoder_res_blocks: usize,
+    /// Residual blocks at the start of each decoder G_A, G_B.
+    pub decoder_res_blocks: usize,
+    /// Residual blocks of each plain CycleGAN generator.
+    pub cyclegan_res_blocks: usize,
+    /// Scaling of the SMN's raw predictions (eta).
+    pub eta: f64,
+    pub smn_input: SmnInput,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self {
+            translator: Translator::Fcyclegan,
+            stn_width: 1.0,
+            smn_width: 1.0,
+            encoder_res_blocks: 4,
+            decoder_res_blocks: 4,
+            cyclegan_res_blocks: 9,
+            eta: 0.008,
+            smn_input: SmnInput::Concat,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LossConfig {
+    pub lambda_c: f64,
+    pub lambda_r: f64,
+    pub lambda_a: f64,
+    pub lambda_d: f64,
+    pub alpha_ap: f64,
+    pub alpha_ds: f64,
+    pub alpha_lr: f64,
+    pub alpha_aux: f64,
+    /// Weight of SSIM against L1 in the appearance term (alpha).
+    pub ssim_alpha: f64,
+    pub ssim_window: i64,
+    /// Number of SMN output scales the SMN loss sums over.
+    pub scales: usize,
+    /// The auxiliary STN loss (step 4) on or off.
+    pub aux: bool,
+    pub supervision: Supervision,
+    /// History pool of fakes for the discriminators.
+    pub pool_size: usize,
+}
+
+impl Default for LossConfig {
+    fn default() -> Self {
+        Self {
+            lambda_c: 10.0,
+            lambda_r: 5.0,
+            lambda_a: 1.0,
+            lambda_d: 1.0,
+            alpha_ap: 1.0,
+            alpha_ds: 0.2,
+            alpha_lr: 0.1,
+            alpha_aux: 20.0,
+            ssim_alpha: 0.9,
+            ssim_window: 5,
+            scales: 4,
+            aux: true,
+            supervision: Supervision::Nir,
+            pool_size: 50,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub batch: usize,
+    pub lr: f64,
+    pub gan_beta1: f64,
+    pub gan_beta2: f64,
+    pub smn_beta1: f64,
+    pub smn_beta2: f64,
+    pub adam_eps: f64,
+    /// Epochs with steps 1-2 only.
+    pub warmup_epochs: usize,
+    /// Epochs with all four steps, after the warm-up.
+    pub epochs: usize,
+    /// When above 0, the budget in iterations instead of epochs (warm-up included).
+    pub iterations: u64,
+    /// When `iterations` is used: how many of them are warm-up.
+    pub warmup_iterations: u64,
+    /// Probability of a horizontal flip of each STN input.
+    pub flip_prob: f64,
+    pub log_every: u64,
+    pub sample_every: u64,
+    pub checkpoint_every: u64,
+    pub keep_checkpoints: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            batch: 16,
+            lr: 2e-4,
+            gan_beta1: 0.5,
+            gan_beta2: 0.999,
+            smn_beta1: 0.9,
+            smn_beta2: 0.999,
+            adam_eps: 1e-8,
+            warmup_epochs: 15,
+            epochs: 10,
+            iterations: 0,
+            warmup_iterations: 0,
+            flip_prob: 0.5,
+            log_every: 10,
+            sample_every: 500,
+            checkpoint_every: 1000,
+            keep_checkpoints: 3,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DataConfig {
+    pub format: DataFormat,
+    /// Dataset root (or list file for `list`); empty for `procedural`.
+    pub root: String,
+    /// PittsStereo collections to train on (empty: the 8 training collections).
+    pub collections: Vec<String>,
+    /// Network input size: every image is resized to width x height (paper: 512x384).
+    pub width: i64,
+    pub height: i64,
+    /// When above 0: resize to width x height first, then take a random crop of this size.
+    pub crop_width: i64,
+    pub crop_height: i64,
+    pub workers: usize,
+    /// Batches decoded ahead of the trainer.
+    pub prefetch: usize,
+    /// Skip unreadable samples (and report how many) instead of stopping.
+    pub skip_bad: bool,
+    /// Procedural data: number of scenes and their seed.
+    pub procedural_count: usize,
+    pub procedural_seed: u64,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        Self {
+            format: DataFormat::Procedural,
+            root: String::new(),
+            collections: Vec::new(),
+            width: 512,
+            height: 384,
+            crop_width: 0,
+            crop_height: 0,
+            workers: 2,
+            prefetch: 4,
+            skip_bad: false,
+            procedural_count: 256,
+            procedural_seed: 1,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub model: ModelConfig,
+    pub loss: LossConfig,
+    pub train: TrainConfig,
+    pub data: DataConfig,
+}
+
+impl Config {
+    /// Size of the tensors the networks see (the crop where one is set).
+    pub fn input_size(&self) -> (i64, i64) {
+        if self.data.crop_width > 0 && self.data.crop_height > 0 {
+            (self.data.crop_width, self.data.crop_height)
+        } else {
+            (self.data.width, self.data.height)
+        }
+    }
+
+    /// Checks values that parse but make no sense, naming the key.
+    pub fn validate(&self) -> Result<()> {
+        let (w, h) = self.input_size();
+        for (key, v) in [
+            ("data.width", self.data.width),
+            ("data.height", self.data.height),
+        ] {
+            if v < 64 {
+                bail!("config: {key} = {v}: must be at least 64");
+            }
+        }
+        if (self.data.crop_width > 0) != (self.data.crop_height > 0) {
+            bail!("config: data.crop_width and data.crop_height must be set together");
+        }
+        if self.data.crop_width > self.data.width || self.data.crop_height > self.data.height {
+            bail!("config: the crop (data.crop_width x data.crop_height) is larger than data.width x data.height");
+        }
+        for (what, (w, h)) in [
+            (
+                "data.width x data.height",
+                (self.data.width, self.data.height),
+            ),
+            ("data.crop_width x data.crop_height", (w, h)),
+        ] {
+            if w % 64 != 0 || h % 64 != 0 {
+                bail!("config: {what} = {w}x{h} must be divisible by 64 (DispNet has 6 stride-2 levels)");
+            }
+        }
+        for (key, v) in [
+            ("model.stn_width", self.model.stn_width),
+            ("model.smn_width", self.model.smn_width),
+        ] {
+            if !(v > 0.0 && v <= 4.0) {
+                bail!("config: {key} = {v}: must be in (0, 4]");
+            }
+        }
+        if self.train.batch == 0 {
+            bail!("config: train.batch must be at least 1");
+        }
+        if !(self.train.lr > 0.0) {
+            bail!("config: train.lr = {}: must be positive", self.train.lr);
+        }
+        if !(0.0..=1.0).contains(&self.train.flip_prob) {
+            bail!(
+                "config: train.flip_prob = {}: must be in [0, 1]",
+                self.train.flip_prob
+            );
+        }
+        if self.loss.scales == 0 || self.loss.scales > 4 {
+            bail!(
+                "config: loss.scales = {}: must be 1..4 (the SMN returns 4 scales)",
+                self.loss.scales
+            );
+        }
+        if self.loss.ssim_window < 1 || self.loss.ssim_window % 2 == 0 {
+            bail!(
+                "config: loss.ssim_window = {}: must be odd and positive",
+                self.loss.ssim_window
+            );
+        }
+        if self.train.iterations == 0 && self.train.epochs + self.train.warmup_epochs == 0 {
+            bail!("config: no budget: set train.iterations or train.epochs");
+        }
+        if self.train.iterations > 0 && self.train.warmup_iterations > self.train.iterations {
+            bail!("config: train.warmup_iterations exceeds train.iterations");
+        }
+        if self.train.keep_checkpoints == 0 {
+            bail!("config: train.keep_checkpoints must be at least 1");
+        }
+        if self.model.translator == Translator::None {
+            if self.model.smn_input == SmnInput::Concat {
+                bail!("config: model.smn_input = \"concat\" needs a translator (model.translator is \"none\")");
+            }
+            if self.loss.supervision != Supervision::Cross {
+                bail!(
+                    "config: loss.supervision must be \"cross\" when model.translator is \"none\""
+                );
+            }
+            if self.loss.aux {
+                bail!("config: loss.aux needs a translator (model.translator is \"none\")");
+            }
+        }
+        if self.data.format != DataFormat::Procedural && self.data.root.is_empty() {
+            bail!(
+                "config: data.root must be set for data.format = {:?}",
+                self.data.format
+            );
+        }
+        if self.data.workers == 0 || self.data.prefetch == 0 {
+            bail!("config: data.workers and data.prefetch must be at least 1");
+        }
+        Ok(())
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("config serialises")
+    }
+
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self> {
+        let cfg: Config = toml::from_str(text)
+            .map_err(|e| anyhow::anyhow!("{origin}: {}", e.message().trim()))?;
+        cfg.validate().with_context(|| format!("in {origin}"))?;
+        Ok(cfg)
+    }
+
+    /// Loads a preset, merges overlays and `key=value` settings in order, and validates.
+    pub fn load(
+        base: Option<&Path>,
+        overlays: &[impl AsRef<Path>],
+        sets: &[String],
+    ) -> Result<Self> {
+        let mut tree = toml::Table::new();
+        let mut origin = String::from("built-in defaults");
+        if let Some(base) = base {
+            merge(&mut tree, read_table(base)?);
+            origin = base.display().to_string();
+        }
+        for o in overlays {
+            merge(&mut tree, read_table(o.as_ref())?);
+            origin.push_str(&format!(" + {}", o.as_ref().display()));
+        }
+        for s in sets {
+            merge(&mut tree, parse_set(s)?);
+            origin.push_str(&format!(" + --set {s}"));
+        }
+        let text = toml::to_string(&tree)?;
+        Self::from_toml_str(&text, &origin)
+    }
+}
+
+fn read_table(path: &Path) -> Result<toml::Table> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read config file {}", path.display()))?;
+    let table: toml::Table = toml::from_str(&text).map_err(|e| {
+        anyhow::anyhow!("{}: not valid TOML: {}", path.display(), e.message().trim())
+    })?;
+    // Parse the file on its own too, so that an unknown key is reported against the file it is in.
+    let _: Config = toml::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.message().trim()))?;
+    Ok(table)
+}
+
+/// `section.key=value`; the value is read as TOML (numbers, booleans, "strings") or else as a bare string.
+pub fn parse_set(s: &str) -> Result<toml::Table> {
+    let (key, value) = s
+        .split_once('=')
+        .with_context(|| format!("--set {s}: expected key=value"))?;
+    let key = key.trim();
+    let value = value.trim();
+    let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(value.to_string()));
+    let parts: Vec<&str> = key.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        bail!("--set {s}: malformed key {key:?}");
+    }
+    let mut leaf = toml::Table::new();
+    leaf.insert(parts[parts.len() - 1].to_string(), parsed);
+    for p in parts[..parts.len() - 1].iter().rev() {
+        let mut t = toml::Table::new();
+        t.insert(p.to_string(), toml::Value::Table(leaf));
+        leaf = t;
+    }
+    Ok(leaf)
+}
+
+/// Deep merge: tables merge key by key, anything else is replaced.
+pub fn merge(dst: &mut toml::Table, src: toml::Table) {
+    for (k, v) in src {
+        match (dst.get_mut(&k), v) {
+            (Some(toml::Value::Table(d)), toml::Value::Table(s)) => merge(d, s),
+            (_, v) => {
+                dst.insert(k, v);
+            }
+        }
+    }
+}

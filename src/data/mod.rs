@@ -1,0 +1,154 @@
+//! Data: the dataset layouts (PittsStereo-RGBNIR as the paper trains on, a plain folder layout and a
+//! list file for users' own rigs, and procedural scenes), the preparation every sample gets (NIR to 3
+//! channels, resize to the network size, optional random crop), the background loader, and the
+//! simulators that make cross-spectral data with exact ground truth.
+
+pub mod folder;
+pub mod loader;
+pub mod nir;
+pub mod pitts;
+pub mod procedural;
+
+use crate::config::{Config, DataFormat};
+use crate::io::{Image, Pfm};
+use crate::rng::Rng;
+use anyhow::{bail, Result};
+use std::path::PathBuf;
+use std::sync::Arc;
+
+/// One stereo pair as stored: VIS left (3 channels), NIR right (1 or 3), optional dense ground truth.
+#[derive(Debug, Clone)]
+pub struct RawPair {
+    pub name: String,
+    pub left_path: PathBuf,
+    pub right_path: PathBuf,
+    pub left: Image,
+    pub right: Image,
+    pub disp: Option<Pfm>,
+}
+
+/// A dataset: a numbered collection of stereo pairs that worker threads may load concurrently.
+pub trait PairSource: Send + Sync {
+    fn len(&self) -> usize;
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// A short name for sample `i` (scene or key), for messages and outputs.
+    fn name(&self, i: usize) -> String;
+    fn load(&self, i: usize) -> Result<RawPair>;
+}
+
+/// Checks the channel counts and that left and right agree in size, naming the files.
+pub fn check_pair(p: &RawPair) -> Result<()> {
+    if p.left.c != 3 && p.left.c != 1 {
+        bail!(
+            "{}: {} channels (expected 1 or 3)",
+            p.left_path.display(),
+            p.left.c
+        );
+    }
+    if p.right.c != 3 && p.right.c != 1 {
+        bail!(
+            "{}: {} channels (expected 1 or 3)",
+            p.right_path.display(),
+            p.right.c
+        );
+    }
+    if (p.left.w, p.left.h) != (p.right.w, p.right.h) {
+        bail!(
+            "left/right size mismatch: {} is {}x{} but {} is {}x{}",
+            p.left_path.display(),
+            p.left.w,
+            p.left.h,
+            p.right_path.display(),
+            p.right.w,
+            p.right.h
+        );
+    }
+    if let Some(d) = &p.disp {
+        if (d.w, d.h) != (p.left.w, p.left.h) {
+            bail!(
+                "ground truth of {} is {}x{}, its left image {}x{}",
+                p.name,
+                d.w,
+                d.h,
+                p.left.w,
+                p.left.h
+            );
+        }
+    }
+    Ok(())
+}
+
+/// How every training sample is prepared: resize to `size`, then (optionally) a random `crop`.
+#[derive(Debug, Clone, Copy)]
+pub struct Prepare {
+    pub size: (usize, usize),
+    pub crop: Option<(usize, usize)>,
+}
+
+impl Prepare {
+    pub fn from_config(cfg: &Config) -> Self {
+        let crop = (cfg.data.crop_width > 0)
+            .then_some((cfg.data.crop_width as usize, cfg.data.crop_height as usize));
+        Prepare {
+            size: (cfg.data.width as usize, cfg.data.height as usize),
+            crop,
+        }
+    }
+
+    pub fn out_size(&self) -> (usize, usize) {
+        self.crop.unwrap_or(self.size)
+    }
+
+    /// Left and right as 3-channel images of `out_size()`; the crop window is the same in both views
+    /// (a crop keeps the horizontal epipolar geometry and the disparities).
+    pub fn apply(&self, p: &RawPair, rng: &mut Rng) -> (Image, Image) {
+        let (w, h) = self.size;
+        let l = p.left.to_rgb().resize(w, h);
+        let r = p.right.to_rgb().resize(w, h);
+        match self.crop {
+            Some((cw, ch)) => {
+                let x0 = rng.below(w - cw + 1);
+                let y0 = rng.below(h - ch + 1);
+                (l.crop(x0, y0, cw, ch), r.crop(x0, y0, cw, ch))
+            }
+            None => (l, r),
+        }
+    }
+}
+
+/// The training source the config names.
+pub fn open_source(cfg: &Config) -> Result<Arc<dyn PairSource>> {
+    let d = &cfg.data;
+    let src: Arc<dyn PairSource> = match d.format {
+        DataFormat::Procedural => Arc::new(procedural::ProceduralSource::new(
+            d.procedural_count,
+            d.procedural_seed,
+            d.width as usize,
+            d.height as usize,
+        )),
+        DataFormat::Folder => Arc::new(folder::FolderSource::open(std::path::Path::new(&d.root))?),
+        DataFormat::List => Arc::new(folder::ListSource::open(std::path::Path::new(&d.root))?),
+        DataFormat::Pittsstereo => {
+            let cols = if d.collections.is_empty() {
+                None
+            } else {
+                Some(d.collections.clone())
+            };
+            Arc::new(pitts::PittsSource::open(
+                std::path::Path::new(&d.root),
+                cols.as_deref(),
+                false,
+            )?)
+        }
+    };
+    if src.is_empty() {
+        bail!(
+            "data: no stereo pairs found under {:?} (format {:?})",
+            d.root,
+            d.format
+        );
+    }
+    Ok(src)
+}

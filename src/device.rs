@@ -1,0 +1,44 @@
+//! Device selection (`--device auto|cpu|cuda[:N]`) and the thread count, both set once per process.
+
+use anyhow::{bail, Result};
+use tch::Device;
+
+/// Parses a device name; `auto` is CUDA:0 where libtorch sees a GPU, else the CPU.
+pub fn parse_device(name: &str) -> Result<Device> {
+    let name = name.trim().to_ascii_lowercase();
+    let dev = match name.as_str() {
+        "auto" => Device::cuda_if_available(),
+        "cpu" => Device::Cpu,
+        "cuda" | "gpu" => Device::Cuda(0),
+        s if s.starts_with("cuda:") => match s[5..].parse::<usize>() {
+            Ok(i) => Device::Cuda(i),
+            Err(_) => bail!("--device {name}: expected cuda:N with N a GPU index"),
+        },
+        _ => bail!("--device {name}: expected auto, cpu, cuda or cuda:N"),
+    };
+    if let Device::Cuda(i) = dev {
+        let n = tch::Cuda::device_count() as usize;
+        if i >= n {
+            bail!("--device {name}: libtorch sees {n} CUDA device(s) on this machine");
+        }
+        tch::Cuda::cudnn_set_benchmark(true);
+    }
+    Ok(dev)
+}
+
+pub fn device_name(d: Device) -> String {
+    match d {
+        Device::Cpu => "cpu".into(),
+        Device::Cuda(i) => format!("cuda:{i}"),
+        other => format!("{other:?}").to_lowercase(),
+    }
+}
+
+/// Sets libtorch's intra-op threads once (0 leaves libtorch's default). Returns the count in force.
+pub fn set_threads(threads: usize) -> usize {
+    if threads > 0 {
+        tch::set_num_threads(threads as i32);
+        tch::set_num_interop_threads(1.max(threads as i32 / 2));
+    }
+    tch::get_num_threads() as usize
+}

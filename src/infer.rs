@@ -1,0 +1,84 @@
+//! Inference (paper, "Training and Testing"): reload a checkpoint folder (its resolved config says
+//! which networks and sizes), resize a pair to the network size, run the translator where the variant
+//! needs it and the SMN without gradients, upsample the finest left disparity bilinearly to the input
+//! image's size and convert it to pixels of that image.
+
+use crate::checkpoint;
+use crate::config::Config;
+use crate::data::RawPair;
+use crate::io::{Image, Pfm};
+use crate::models::Networks;
+use crate::train::predict;
+use anyhow::{bail, Result};
+use std::path::{Path, PathBuf};
+use tch::Device;
+
+pub struct Model {
+    pub cfg: Config,
+    pub nets: Networks,
+    pub device: Device,
+    pub checkpoint: PathBuf,
+}
+
+impl Model {
+    /// Loads `dir`: a checkpoint folder, or a run folder (its newest checkpoint).
+    pub fn load(dir: &Path, device: Device) -> Result<Model> {
+        let ckpt = checkpoint::resolve(dir)?;
+        let cfg = checkpoint::read_config(&ckpt)?;
+        let nets = Networks::new(&cfg, device);
+        checkpoint::load_networks(&nets, &ckpt)?;
+        Ok(Model {
+            cfg,
+            nets,
+            device,
+            checkpoint: ckpt,
+        })
+    }
+
+    /// Size the networks run at (data.width x data.height; the SMN is fully convolutional).
+    pub fn run_size(&self) -> (usize, usize) {
+        (self.cfg.data.width as usize, self.cfg.data.height as usize)
+    }
+
+    /// Left disparity in pixels of the input image, at the input's size.
+    pub fn disparity(&self, left: &Image, right: &Image) -> Result<Pfm> {
+        if (left.w, left.h) != (right.w, right.h) {
+            bail!(
+                "left is {}x{} but right is {}x{}",
+                left.w,
+                left.h,
+                right.w,
+                right.h
+            );
+        }
+        for (name, img) in [("left", left), ("right", right)] {
+            if img.c != 1 && img.c != 3 {
+                bail!("{name} image has {} channels (expected 1 or 3)", img.c);
+            }
+        }
+        let (w, h) = self.run_size();
+        let t =
+            |img: &Image| img.to_rgb().resize(w, h).to_tensor().to_device(self.device) * 2.0 - 1.0;
+        let (a, b) = (t(left), t(right));
+        let disp = predict(&self.nets, &self.cfg, &a, &b);
+        // The SMN predicts a fraction of the width of the tensors it was trained on (the crop, if any).
+        let train_w = self.cfg.input_size().0 as f64;
+        let px = tch::no_grad(|| {
+            disp.left(0)
+                .upsample_bilinear2d([left.h as i64, left.w as i64], false, None, None)
+                * (train_w * left.w as f64 / w as f64)
+        });
+        let img = Image::from_tensor(&px.squeeze_dim(0))?;
+        Ok(Pfm::grey(left.w, left.h, img.data))
+    }
+
+    pub fn disparity_pair(&self, p: &RawPair) -> Result<Pfm> {
+        self.disparity(&p.left, &p.right).map_err(|e| {
+            e.context(format!(
+                "pair {} / {}",
+                p.left_path.display(),
+                p.right_path.display()
+            ))
+        })
+    }
+}

@@ -1,0 +1,387 @@
+//! File formats: PFM disparity maps (the standard format: `Pf`/`PF` header, negative scale =
+//! little-endian, rows stored bottom to top), images to and from planar f32 buffers in [0, 1]
+//! (8- and 16-bit PNG and JPEG, grey or colour), and tensors to PNG. Every error names the file.
+
+use anyhow::{bail, Context, Result};
+use std::io::Write;
+use std::path::Path;
+use tch::{Kind, Tensor};
+
+/// A planar image: `c` channels of `h` x `w` f32 values (row-major per channel), in [0, 1] for pictures.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Image {
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub data: Vec<f32>,
+}
+
+impl Image {
+    pub fn new(c: usize, h: usize, w: usize) -> Self {
+        Image {
+            c,
+            h,
+            w,
+            data: vec![0.0; c * h * w],
+        }
+    }
+
+    pub fn at(&self, ch: usize, y: usize, x: usize) -> f32 {
+        self.data[(ch * self.h + y) * self.w + x]
+    }
+
+    pub fn set(&mut self, ch: usize, y: usize, x: usize, v: f32) {
+        self.data[(ch * self.h + y) * self.w + x] = v;
+    }
+
+    /// Grey replicated to 3 channels (the networks see NIR as 3 channels, as the paper).
+    pub fn to_rgb(&self) -> Image {
+        match self.c {
+            3 => self.clone(),
+            1 => Image {
+                c: 3,
+                h: self.h,
+                w: self.w,
+                data: self.data.repeat(3),
+            },
+            c => panic!("to_rgb on a {c}-channel image"),
+        }
+    }
+
+    /// Mean over channels.
+    pub fn to_grey(&self) -> Image {
+        if self.c == 1 {
+            return self.clone();
+        }
+        let n = self.h * self.w;
+        let mut out = Image::new(1, self.h, self.w);
+        for i in 0..n {
+            out.data[i] = (0..self.c).map(|k| self.data[k * n + i]).sum::<f32>() / self.c as f32;
+        }
+        out
+    }
+
+    /// Bilinear resize (align-corners = false, as image libraries do), each channel alike.
+    pub fn resize(&self, w: usize, h: usize) -> Image {
+        if w == self.w && h == self.h {
+            return self.clone();
+        }
+        let mut out = Image::new(self.c, h, w);
+        let sx = self.w as f32 / w as f32;
+        let sy = self.h as f32 / h as f32;
+        // Box-average first when shrinking a lot, so that texture does not alias.
+        let src = if sx >= 2.0 || sy >= 2.0 {
+            self.box_shrink(sx.floor().max(1.0) as usize, sy.floor().max(1.0) as usize)
+        } else {
+            self.clone()
+        };
+        let sx = src.w as f32 / w as f32;
+        let sy = src.h as f32 / h as f32;
+        for y in 0..h {
+            let fy = ((y as f32 + 0.5) * sy - 0.5).clamp(0.0, (src.h - 1) as f32);
+            let y0 = fy.floor() as usize;
+            let y1 = (y0 + 1).min(src.h - 1);
+            let ty = fy - y0 as f32;
+            for x in 0..w {
+                let fx = ((x as f32 + 0.5) * sx - 0.5).clamp(0.0, (src.w - 1) as f32);
+                let x0 = fx.floor() as usize;
+                let x1 = (x0 + 1).min(src.w - 1);
+                let tx = fx - x0 as f32;
+                for c in 0..src.c {
+                    let a = src.at(c, y0, x0) * (1.0 - tx) + src.at(c, y0, x1) * tx;
+                    let b = src.at(c, y1, x0) * (1.0 - tx) + src.at(c, y1, x1) * tx;
+                    out.set(c, y, x, a * (1.0 - ty) + b * ty);
+                }
+            }
+        }
+        out
+    }
+
+    fn box_shrink(&self, fx: usize, fy: usize) -> Image {
+        let (w, h) = (self.w / fx, self.h / fy);
+        let mut out = Image::new(self.c, h, w);
+        let norm = 1.0 / (fx * fy) as f32;
+        for c in 0..self.c {
+            for y in 0..h {
+                for x in 0..w {
+                    let mut s = 0.0;
+                    for dy in 0..fy {
+                        for dx in 0..fx {
+                            s += self.at(c, y * fy + dy, x * fx + dx);
+                        }
+                    }
+                    out.set(c, y, x, s * norm);
+                }
+            }
+        }
+        out
+    }
+
+    /// The window [x0, x0 + w) x [y0, y0 + h).
+    pub fn crop(&self, x0: usize, y0: usize, w: usize, h: usize) -> Image {
+        let mut out = Image::new(self.c, h, w);
+        for c in 0..self.c {
+            for y in 0..h {
+                let src = (c * self.h + y0 + y) * self.w + x0;
+                let dst = (c * h + y) * w;
+                out.data[dst..dst + w].copy_from_slice(&self.data[src..src + w]);
+            }
+        }
+        out
+    }
+
+    /// [1, C, H, W] float tensor.
+    pub fn to_tensor(&self) -> Tensor {
+        Tensor::from_slice(&self.data).view([1, self.c as i64, self.h as i64, self.w as i64])
+    }
+
+    /// From a [C, H, W] or [1, C, H, W] tensor.
+    pub fn from_tensor(t: &Tensor) -> Result<Image> {
+        let t = if t.dim() == 4 {
+            t.squeeze_dim(0)
+        } else {
+            t.shallow_clone()
+        };
+        let s = t.size();
+        if s.len() != 3 {
+            bail!("expected a [C,H,W] tensor, got {s:?}");
+        }
+        let t = t
+            .to_kind(Kind::Float)
+            .to_device(tch::Device::Cpu)
+            .contiguous();
+        let data = Vec::<f32>::try_from(t.view([-1]))?;
+        Ok(Image {
+            c: s[0] as usize,
+            h: s[1] as usize,
+            w: s[2] as usize,
+            data,
+        })
+    }
+}
+
+/// Reads an image as planar f32 in [0, 1]: 1 channel for grey sources, 3 for colour (alpha dropped).
+pub fn read_image(path: &Path) -> Result<Image> {
+    if !path.exists() {
+        bail!("image file {} does not exist", path.display());
+    }
+    let img = image::ImageReader::open(path)
+        .with_context(|| format!("cannot open image {}", path.display()))?
+        .with_guessed_format()
+        .with_context(|| format!("cannot read image {}", path.display()))?
+        .decode()
+        .map_err(|e| anyhow::anyhow!("cannot decode image {}: {e}", path.display()))?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    if w == 0 || h == 0 {
+        bail!("image {} is empty", path.display());
+    }
+    let grey = matches!(img.color().channel_count(), 1 | 2);
+    if grey {
+        let buf = img.to_luma32f();
+        Ok(Image {
+            c: 1,
+            h,
+            w,
+            data: buf.into_raw(),
+        })
+    } else {
+        let buf = img.to_rgb32f();
+        let raw = buf.into_raw();
+        let n = w * h;
+        let mut data = vec![0.0; 3 * n];
+        for i in 0..n {
+            for c in 0..3 {
+                data[c * n + i] = raw[i * 3 + c];
+            }
+        }
+        Ok(Image { c: 3, h, w, data })
+    }
+}
+
+/// Writes a 1- or 3-channel image in [0, 1] as an 8-bit PNG (atomically: temporary name, then rename).
+pub fn write_png(path: &Path, img: &Image) -> Result<()> {
+    let n = img.w * img.h;
+    let q = |v: f32| (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
+    let mut rgb = vec![0u8; n * 3];
+    for i in 0..n {
+        for c in 0..3 {
+            rgb[i * 3 + c] = q(img.data[(if img.c == 1 { 0 } else { c }) * n + i]);
+        }
+    }
+    write_rgb8(path, img.w, img.h, &rgb)
+}
+
+/// Writes interleaved 8-bit RGB as PNG, atomically.
+pub fn write_rgb8(path: &Path, w: usize, h: usize, rgb: &[u8]) -> Result<()> {
+    ensure_parent(path)?;
+    let tmp = tmp_name(path);
+    image::save_buffer_with_format(
+        &tmp,
+        rgb,
+        w as u32,
+        h as u32,
+        image::ExtendedColorType::Rgb8,
+        image::ImageFormat::Png,
+    )
+    .with_context(|| format!("cannot write PNG {}", path.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot write PNG {}", path.display()))?;
+    Ok(())
+}
+
+/// Writes a 16-bit grey PNG (for NIR renderings that keep precision).
+pub fn write_png16_grey(path: &Path, img: &Image) -> Result<()> {
+    ensure_parent(path)?;
+    let data: Vec<u16> = img.data[..img.w * img.h]
+        .iter()
+        .map(|v| (v.clamp(0.0, 1.0) * 65535.0 + 0.5) as u16)
+        .collect();
+    let buf: image::ImageBuffer<image::Luma<u16>, Vec<u16>> =
+        image::ImageBuffer::from_raw(img.w as u32, img.h as u32, data).context("image buffer")?;
+    let tmp = tmp_name(path);
+    buf.save_with_format(&tmp, image::ImageFormat::Png)
+        .with_context(|| format!("cannot write PNG {}", path.display()))?;
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}
+
+fn ensure_parent(path: &Path) -> Result<()> {
+    if let Some(p) = path.parent() {
+        if !p.as_os_str().is_empty() {
+            std::fs::create_dir_all(p)
+                .with_context(|| format!("cannot create folder {}", p.display()))?;
+        }
+    }
+    Ok(())
+}
+
+fn tmp_name(path: &Path) -> std::path::PathBuf {
+    let mut name = path
+        .file_name()
+        .map(|s| s.to_os_string())
+        .unwrap_or_default();
+    name.push(".tmp");
+    let mut tmp = path.with_file_name(name);
+    // Keep the real extension last so that format guessing by extension still works.
+    if let Some(ext) = path.extension() {
+        tmp.set_extension(format!("tmp.{}", ext.to_string_lossy()));
+    }
+    tmp
+}
+
+/// A single-channel float map (disparity), `w` x `h`, row-major from the top row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pfm {
+    pub w: usize,
+    pub h: usize,
+    /// 1 or 3 channels, interleaved per pixel as the format stores them.
+    pub channels: usize,
+    pub data: Vec<f32>,
+}
+
+impl Pfm {
+    pub fn grey(w: usize, h: usize, data: Vec<f32>) -> Self {
+        Pfm {
+            w,
+            h,
+            channels: 1,
+            data,
+        }
+    }
+}
+
+/// Reads a PFM file (`Pf` grey or `PF` colour; either endianness; rows bottom to top in the file).
+pub fn read_pfm(path: &Path) -> Result<Pfm> {
+    let bytes =
+        std::fs::read(path).with_context(|| format!("cannot read PFM {}", path.display()))?;
+    parse_pfm(&bytes).with_context(|| format!("malformed PFM {}", path.display()))
+}
+
+pub fn parse_pfm(bytes: &[u8]) -> Result<Pfm> {
+    // Three whitespace-separated header tokens, then exactly one whitespace byte before the data.
+    let mut pos = 0;
+    let mut tokens = Vec::new();
+    while tokens.len() < 4 {
+        while pos < bytes.len() && bytes[pos].is_ascii_whitespace() {
+            pos += 1;
+        }
+        let start = pos;
+        while pos < bytes.len() && !bytes[pos].is_ascii_whitespace() {
+            pos += 1;
+        }
+        if start == pos {
+            bail!("truncated header");
+        }
+        tokens.push(std::str::from_utf8(&bytes[start..pos])?.to_string());
+    }
+    pos += 1; // the single whitespace after the scale
+    let channels = match tokens[0].as_str() {
+        "Pf" => 1,
+        "PF" => 3,
+        t => bail!("bad magic {t:?} (expected Pf or PF)"),
+    };
+    let w: usize = tokens[1].parse().context("bad width")?;
+    let h: usize = tokens[2].parse().context("bad height")?;
+    let scale: f64 = tokens[3].parse().context("bad scale")?;
+    if scale == 0.0 {
+        bail!("scale 0");
+    }
+    let little = scale < 0.0;
+    let n = w * h * channels;
+    if bytes.len() < pos + 4 * n {
+        bail!(
+            "expected {} bytes of data, found {}",
+            4 * n,
+            bytes.len().saturating_sub(pos)
+        );
+    }
+    let mut data = vec![0f32; n];
+    let row = w * channels;
+    for fy in 0..h {
+        let y = h - 1 - fy; // file rows run bottom to top
+        for i in 0..row {
+            let off = pos + 4 * (fy * row + i);
+            let b = [bytes[off], bytes[off + 1], bytes[off + 2], bytes[off + 3]];
+            data[y * row + i] = if little {
+                f32::from_le_bytes(b)
+            } else {
+                f32::from_be_bytes(b)
+            };
+        }
+    }
+    Ok(Pfm {
+        w,
+        h,
+        channels,
+        data,
+    })
+}
+
+/// Encodes a PFM, little-endian (scale -1) unless `big_endian`.
+pub fn encode_pfm(p: &Pfm, big_endian: bool) -> Vec<u8> {
+    let magic = if p.channels == 3 { "PF" } else { "Pf" };
+    let scale = if big_endian { "1.0" } else { "-1.0" };
+    let mut out = format!("{magic}\n{} {}\n{scale}\n", p.w, p.h).into_bytes();
+    let row = p.w * p.channels;
+    for y in (0..p.h).rev() {
+        for v in &p.data[y * row..(y + 1) * row] {
+            out.extend_from_slice(&if big_endian {
+                v.to_be_bytes()
+            } else {
+                v.to_le_bytes()
+            });
+        }
+    }
+    out
+}
+
+/// Writes a little-endian PFM atomically.
+pub fn write_pfm(path: &Path, p: &Pfm) -> Result<()> {
+    ensure_parent(path)?;
+    let tmp = tmp_name(path);
+    let mut f = std::fs::File::create(&tmp)
+        .with_context(|| format!("cannot write PFM {}", path.display()))?;
+    f.write_all(&encode_pfm(p, false))?;
+    f.sync_all().ok();
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot write PFM {}", path.display()))?;
+    Ok(())
+}

@@ -1,0 +1,128 @@
+//! The stereo matching network (SMN): DispNetS (Mayer et al. 2016, the variant without correlation),
+//! paper section "Cross-spectral Stereo Matching Network". Encoder conv1..conv6b, decoder upconv5..1 with
+//! skip connections and a prediction pr_k at every level; the four finest predictions (1/2 .. 1/16 of
+//! the input, multi-scale as monodepth) are returned, each with 2 channels (left and right disparity).
+//! Disparity head: a fraction of the input width, clamp(eta * raw, 0, 1), so in pixels it lies in
+//! [0, width] (METHOD.md "(choice)": the fraction, as DMC on the same data with the same eta).
+
+use super::layers::{ch, instance_norm, kaiming_conv, kaiming_upconv, lrelu};
+use tch::nn::{self, Module};
+use tch::Tensor;
+
+const SLOPE: f64 = 0.1;
+
+#[derive(Debug)]
+pub struct DispNet {
+    enc: Vec<nn::Conv2D>,
+    pr6: nn::Conv2D,
+    upconv: Vec<nn::ConvTranspose2D>,
+    iconv: Vec<nn::Conv2D>,
+    pr: Vec<nn::Conv2D>,
+    eta: f64,
+}
+
+/// The SMN's output: disparities as a fraction of the width, finest first ([N,2,H/2,W/2], ... H/16).
+pub struct Disparities {
+    pub scales: Vec<Tensor>,
+}
+
+impl Disparities {
+    /// Left (channel 0) disparity at scale s, [N,1,h,w].
+    pub fn left(&self, s: usize) -> Tensor {
+        self.scales[s].narrow(1, 0, 1)
+    }
+    /// Right (channel 1) disparity at scale s, [N,1,h,w].
+    pub fn right(&self, s: usize) -> Tensor {
+        self.scales[s].narrow(1, 1, 1)
+    }
+}
+
+impl DispNet {
+    /// `in_ch`: 12 for the `concat` input, 6 for `ori`.
+    pub fn new(p: nn::Path, in_ch: i64, width: f64, eta: f64) -> Self {
+        let c = |n| ch(n, width);
+        // (name, out channels, kernel, stride) of the encoder, as the DispNetS table.
+        let table: [(&str, i64, i64, i64); 10] = [
+            ("conv1", 64, 7, 2),
+            ("conv2", 128, 5, 2),
+            ("conv3a", 256, 5, 2),
+            ("conv3b", 256, 3, 1),
+            ("conv4a", 512, 3, 2),
+            ("conv4b", 512, 3, 1),
+            ("conv5a", 512, 3, 2),
+            ("conv5b", 512, 3, 1),
+            ("conv6a", 1024, 3, 2),
+            ("conv6b", 1024, 3, 1),
+        ];
+        let mut enc = Vec::new();
+        let mut cin = in_ch;
+        for (name, cout, k, s) in table {
+            enc.push(kaiming_conv(&p / name, cin, c(cout), k, s));
+            cin = c(cout);
+        }
+        let pr6 = kaiming_conv(&p / "pr6", c(1024), 2, 3, 1);
+        // Decoder levels k = 5..1: upconv channels, skip channels (conv5b, conv4b, conv3b, conv2, conv1).
+        let up_ch = [512, 256, 128, 64, 32];
+        let skip_ch = [512, 512, 256, 128, 64];
+        let (mut upconv, mut iconv, mut pr) = (Vec::new(), Vec::new(), Vec::new());
+        let mut prev = c(1024);
+        for (i, k) in (1..=5).rev().enumerate() {
+            let u = c(up_ch[i]);
+            upconv.push(kaiming_upconv(&p / format!("upconv{k}"), prev, u));
+            iconv.push(kaiming_conv(
+                &p / format!("iconv{k}"),
+                u + 2 + c(skip_ch[i]),
+                u,
+                3,
+                1,
+            ));
+            pr.push(kaiming_conv(&p / format!("pr{k}"), u, 2, 3, 1));
+            prev = u;
+        }
+        DispNet {
+            enc,
+            pr6,
+            upconv,
+            iconv,
+            pr,
+            eta,
+        }
+    }
+
+    /// The SMN input: instance-normalised left and right images concatenated on channels.
+    pub fn prepare_input(left: &Tensor, right: &Tensor) -> Tensor {
+        Tensor::cat(&[instance_norm(left), instance_norm(right)], 1)
+    }
+
+    /// Forward pass on a prepared input [N, in_ch, H, W] (H, W divisible by 64).
+    pub fn forward(&self, x: &Tensor) -> Disparities {
+        let mut feats = Vec::with_capacity(10);
+        let mut y = x.shallow_clone();
+        for conv in &self.enc {
+            y = lrelu(&conv.forward(&y), SLOPE);
+            feats.push(y.shallow_clone());
+        }
+        // Skips for levels 5..1: conv5b, conv4b, conv3b, conv2, conv1.
+        let skips = [&feats[7], &feats[5], &feats[3], &feats[1], &feats[0]];
+        let mut raw = self.pr6.forward(&y);
+        let mut outs = Vec::with_capacity(5);
+        for i in 0..5 {
+            let up = lrelu(&self.upconv[i].forward(&y), SLOPE);
+            let (h, w) = (up.size()[2], up.size()[3]);
+            let raw_up = raw.upsample_bilinear2d([h, w], false, None, None);
+            y = lrelu(
+                &self.iconv[i].forward(&Tensor::cat(&[&up, &raw_up, skips[i]], 1)),
+                SLOPE,
+            );
+            raw = self.pr[i].forward(&y);
+            outs.push(raw.shallow_clone());
+        }
+        // outs: pr5, pr4, pr3, pr2, pr1; return pr1..pr4 (finest first) through the disparity head.
+        let scales = outs[1..]
+            .iter()
+            .rev()
+            .map(|r| (r * self.eta).clamp(0.0, 1.0))
+            .collect();
+        Disparities { scales }
+    }
+}

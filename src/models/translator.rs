@@ -1,0 +1,192 @@
+//! The spectral translation network (STN), paper section "Spectral Translation Network".
+//!
+//! F-cycleGAN: a shared encoder `F: image -> X` for both spectra and two decoders `G_A: X -> A`,
+//! `G_B: X -> B`, built from the CycleGAN ResNet generator (Zhu et al. 2017) cut in two:
+//! F = c7s1-64, d128, d256, 4 residual blocks; G = 4 residual blocks, u128, u64, c7s1-3, tanh.
+//! The plain CycleGAN of the "STN + SMN" ablation has two full generators G_AB, G_BA (9 residual
+//! blocks, no shared encoder) behind the same interface.
+
+use super::layers::{ch, gauss_conv, gauss_upconv, instance_norm, ResBlock};
+use crate::config::{ModelConfig, Translator};
+use tch::nn::{self, Module};
+use tch::Tensor;
+
+/// c7s1-64, d128, d256, then residual blocks: the encoder half of a CycleGAN generator.
+#[derive(Debug)]
+pub struct Encoder {
+    c1: nn::Conv2D,
+    d1: nn::Conv2D,
+    d2: nn::Conv2D,
+    res: Vec<ResBlock>,
+}
+
+impl Encoder {
+    pub fn new(p: nn::Path, width: f64, blocks: usize) -> Self {
+        let (c64, c128, c256) = (ch(64, width), ch(128, width), ch(256, width));
+        Encoder {
+            c1: gauss_conv(&p / "c7s1", 3, c64, 7, 1, 0),
+            d1: gauss_conv(&p / "d128", c64, c128, 3, 2, 1),
+            d2: gauss_conv(&p / "d256", c128, c256, 3, 2, 1),
+            res: (0..blocks)
+                .map(|i| ResBlock::new(&p / format!("res{i}"), c256))
+                .collect(),
+        }
+    }
+}
+
+impl Module for Encoder {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let mut y = instance_norm(&self.c1.forward(&x.reflection_pad2d([3, 3, 3, 3]))).relu();
+        y = instance_norm(&self.d1.forward(&y)).relu();
+        y = instance_norm(&self.d2.forward(&y)).relu();
+        for r in &self.res {
+            y = r.forward(&y);
+        }
+        y
+    }
+}
+
+/// Residual blocks, u128, u64, c7s1-3, tanh: the decoder half of a CycleGAN generator.
+#[derive(Debug)]
+pub struct Decoder {
+    res: Vec<ResBlock>,
+    u1: nn::ConvTranspose2D,
+    u2: nn::ConvTranspose2D,
+    out: nn::Conv2D,
+}
+
+impl Decoder {
+    pub fn new(p: nn::Path, width: f64, blocks: usize) -> Self {
+        let (c64, c128, c256) = (ch(64, width), ch(128, width), ch(256, width));
+        Decoder {
+            res: (0..blocks)
+                .map(|i| ResBlock::new(&p / format!("res{i}"), c256))
+                .collect(),
+            u1: gauss_upconv(&p / "u128", c256, c128),
+            u2: gauss_upconv(&p / "u64", c128, c64),
+            out: gauss_conv(&p / "c7s1", c64, 3, 7, 1, 0),
+        }
+    }
+}
+
+impl Module for Decoder {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let mut y = x.shallow_clone();
+        for r in &self.res {
+            y = r.forward(&y);
+        }
+        y = instance_norm(&self.u1.forward(&y)).relu();
+        y = instance_norm(&self.u2.forward(&y)).relu();
+        self.out.forward(&y.reflection_pad2d([3, 3, 3, 3])).tanh()
+    }
+}
+
+#[derive(Debug)]
+enum Kind {
+    /// Shared encoder F, decoders G_A, G_B.
+    FCycle {
+        f: Encoder,
+        g_a: Decoder,
+        g_b: Decoder,
+    },
+    /// Two full generators, each an encoder and a decoder of its own.
+    Cycle {
+        g_ab: (Encoder, Decoder),
+        g_ba: (Encoder, Decoder),
+    },
+}
+
+/// Everything the GAN step needs from one forward pass (images in [-1, 1]).
+pub struct GanOutputs {
+    pub fake_a: Tensor,
+    pub fake_b: Tensor,
+    pub cyc_a: Tensor,
+    pub cyc_b: Tensor,
+    /// Auto-encoder reconstructions G_A(F(I_A)), G_B(F(I_B)); F-cycleGAN only.
+    pub rec: Option<(Tensor, Tensor)>,
+}
+
+#[derive(Debug)]
+pub struct SpectralTranslator {
+    kind: Kind,
+}
+
+impl SpectralTranslator {
+    pub fn new(p: &nn::Path, translator: Translator, m: &ModelConfig) -> Self {
+        let w = m.stn_width;
+        let kind = match translator {
+            Translator::Fcyclegan => Kind::FCycle {
+                f: Encoder::new(p / "f", w, m.encoder_res_blocks),
+                g_a: Decoder::new(p / "g_a", w, m.decoder_res_blocks),
+                g_b: Decoder::new(p / "g_b", w, m.decoder_res_blocks),
+            },
+            Translator::Cyclegan => Kind::Cycle {
+                g_ab: (
+                    Encoder::new(p / "g_ab" / "enc", w, m.cyclegan_res_blocks),
+                    Decoder::new(p / "g_ab" / "dec", w, 0),
+                ),
+                g_ba: (
+                    Encoder::new(p / "g_ba" / "enc", w, m.cyclegan_res_blocks),
+                    Decoder::new(p / "g_ba" / "dec", w, 0),
+                ),
+            },
+            Translator::None => panic!("SpectralTranslator::new called for translator = none"),
+        };
+        SpectralTranslator { kind }
+    }
+
+    pub fn is_fcycle(&self) -> bool {
+        matches!(self.kind, Kind::FCycle { .. })
+    }
+
+    /// A -> B (VIS to fake NIR): G_B(F(x)) or G_AB(x).
+    pub fn to_b(&self, x: &Tensor) -> Tensor {
+        match &self.kind {
+            Kind::FCycle { f, g_b, .. } => g_b.forward(&f.forward(x)),
+            Kind::Cycle { g_ab, .. } => g_ab.1.forward(&g_ab.0.forward(x)),
+        }
+    }
+
+    /// B -> A (NIR to fake VIS): G_A(F(x)) or G_BA(x).
+    pub fn to_a(&self, x: &Tensor) -> Tensor {
+        match &self.kind {
+            Kind::FCycle { f, g_a, .. } => g_a.forward(&f.forward(x)),
+            Kind::Cycle { g_ba, .. } => g_ba.1.forward(&g_ba.0.forward(x)),
+        }
+    }
+
+    /// The forward pass of the GAN step, sharing F's encodings between translation and reconstruction.
+    pub fn gan_forward(&self, a: &Tensor, b: &Tensor) -> GanOutputs {
+        match &self.kind {
+            Kind::FCycle { f, g_a, g_b } => {
+                let x_a = f.forward(a);
+                let x_b = f.forward(b);
+                let fake_b = g_b.forward(&x_a);
+                let fake_a = g_a.forward(&x_b);
+                let cyc_a = g_a.forward(&f.forward(&fake_b));
+                let cyc_b = g_b.forward(&f.forward(&fake_a));
+                let rec = Some((g_a.forward(&x_a), g_b.forward(&x_b)));
+                GanOutputs {
+                    fake_a,
+                    fake_b,
+                    cyc_a,
+                    cyc_b,
+                    rec,
+                }
+            }
+            Kind::Cycle { .. } => {
+                let fake_b = self.to_b(a);
+                let fake_a = self.to_a(b);
+                let cyc_a = self.to_a(&fake_b);
+                let cyc_b = self.to_b(&fake_a);
+                GanOutputs {
+                    fake_a,
+                    fake_b,
+                    cyc_a,
+                    cyc_b,
+                    rec: None,
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,323 @@
+//! The training run around the four steps: run folders, the background loader, a progress bar with
+//! losses, rate and ETA, `metrics.jsonl`, sample grids (left VIS, fake NIR, right NIR, fake VIS,
+//! disparity, as the paper's Fig. 5), a loss-curve plot, periodic atomic checkpoints, resume, and a clean
+//! stop on Ctrl-C or SIGTERM (finish the step, write a checkpoint, exit).
+
+use crate::checkpoint;
+use crate::config::Config;
+use crate::data::{self, loader::Loader, Prepare};
+use crate::draw;
+use crate::io::Image;
+use crate::train::{budget, finest_pixels, to_unit, Trainer};
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::OnceLock;
+use std::time::Instant;
+use tch::{Device, Tensor};
+
+static STOP: OnceLock<&'static AtomicBool> = OnceLock::new();
+
+/// Installs the Ctrl-C / SIGTERM handler once per process and returns the flag it sets.
+pub fn stop_flag() -> &'static AtomicBool {
+    STOP.get_or_init(|| {
+        let flag: &'static AtomicBool = Box::leak(Box::new(AtomicBool::new(false)));
+        let _ = ctrlc::set_handler(move || {
+            if flag.swap(true, Ordering::SeqCst) {
+                eprintln!("second interrupt: exiting at once (the last checkpoint stays loadable)");
+                std::process::exit(130);
+            }
+            eprintln!("interrupt: finishing this step, then writing a checkpoint");
+        });
+        flag
+    })
+}
+
+pub struct TrainOptions {
+    pub cfg: Config,
+    pub run_dir: PathBuf,
+    /// Continue from the newest checkpoint in `run_dir`.
+    pub resume: bool,
+    /// Start over in a run folder that already holds checkpoints.
+    pub overwrite: bool,
+    pub device: Device,
+    pub seed: u64,
+    pub quiet: bool,
+    /// Stop after this many iterations in this process (the budget stays the config's).
+    pub max_steps: Option<u64>,
+}
+
+pub const METRICS_FILE: &str = "metrics.jsonl";
+
+/// Trains; returns the folder of the last checkpoint written.
+pub fn train(opts: TrainOptions) -> Result<PathBuf> {
+    let run = &opts.run_dir;
+    let existing = checkpoint::list(run);
+    let cfg = opts.cfg.clone();
+    let mut seed = opts.seed;
+    let resume_from = if opts.resume {
+        match existing.last() {
+            Some((_, p)) => {
+                // The seed, like everything else, comes from the checkpoint.
+                seed = checkpoint::read_state(p)?.seed;
+                Some(p.clone())
+            }
+            None => None,
+        }
+    } else {
+        if !existing.is_empty() && !opts.overwrite {
+            bail!(
+                "run folder {} already holds checkpoints: pass --resume {} to continue it, or --overwrite to start again",
+                run.display(),
+                run.display()
+            );
+        }
+        if opts.overwrite && run.exists() {
+            let _ = std::fs::remove_dir_all(run.join("checkpoints"));
+            let _ = std::fs::remove_file(run.join(METRICS_FILE));
+            let _ = std::fs::remove_dir_all(run.join("samples"));
+        }
+        None
+    };
+    std::fs::create_dir_all(run)
+        .with_context(|| format!("cannot create run folder {}", run.display()))?;
+    std::fs::write(run.join("config.toml"), cfg.to_toml())
+        .with_context(|| format!("cannot write {}", run.join("config.toml").display()))?;
+
+    let src = data::open_source(&cfg)?;
+    let mut trainer = Trainer::new(&cfg, opts.device, seed);
+    let mut last_ckpt = None;
+    if let Some(p) = &resume_from {
+        let st = trainer.restore(p)?;
+        tracing::info!(
+            "resumed {} at step {} (epoch {})",
+            p.display(),
+            st.step,
+            st.epoch
+        );
+        last_ckpt = Some(p.clone());
+    }
+    let (total, warmup) = budget(&cfg, src.len());
+    let per_epoch = data::loader::batches_per_epoch(src.len(), cfg.train.batch);
+    if trainer.step >= total {
+        tracing::info!(
+            "run {} is already complete ({} of {} iterations)",
+            run.display(),
+            trainer.step,
+            total
+        );
+        return match last_ckpt {
+            Some(p) => Ok(p),
+            None => trainer.save(run, trainer.step / per_epoch),
+        };
+    }
+    tracing::info!(
+        "training {} pairs, {} iterations ({} warm-up), batch {}, input {:?}, on {:?}, run folder {}",
+        src.len(),
+        total,
+        warmup,
+        cfg.train.batch,
+        cfg.input_size(),
+        opts.device,
+        run.display()
+    );
+    let mut loader = Loader::new(
+        src.clone(),
+        Prepare::from_config(&cfg),
+        cfg.train.batch,
+        seed,
+        trainer.step,
+        cfg.data.workers,
+        cfg.data.prefetch,
+        cfg.data.skip_bad,
+    );
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(run.join(METRICS_FILE))
+        .with_context(|| format!("cannot open {}", run.join(METRICS_FILE).display()))?;
+    let bar = if opts.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(total)
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {per_sec} ETA {eta} {msg}",
+        )
+        .unwrap()
+        .progress_chars("=> "),
+    );
+    bar.set_position(trainer.step);
+    let stop = stop_flag();
+    let started = trainer.step;
+    let mut window_t = Instant::now();
+    let mut window_n = 0u64;
+    let mut window_wait = loader.waited;
+    while trainer.step < total {
+        if opts.max_steps.is_some_and(|m| trainer.step - started >= m) {
+            break;
+        }
+        let hb = loader.next_batch()?;
+        let (a, b) = hb.to_tensors(opts.device);
+        let warm = trainer.step < warmup;
+        let step = trainer.step;
+        let rep = match trainer.train_step(&a, &b, warm) {
+            Ok(r) => r,
+            Err(e) => {
+                bar.abandon();
+                return Err(e);
+            }
+        };
+        window_n += 1;
+        let done = trainer.step;
+        bar.set_position(done);
+        let msg: Vec<String> = rep
+            .losses
+            .iter()
+            .filter(|(k, _)| ["d", "g", "smn", "aux"].contains(k))
+            .map(|(k, v)| format!("{k} {v:.3}"))
+            .collect();
+        bar.set_message(format!(
+            "{}{}",
+            if warm { "warm-up " } else { "" },
+            msg.join(" ")
+        ));
+        if done % cfg.train.log_every == 0 || done == total {
+            let secs = window_t.elapsed().as_secs_f64() / window_n.max(1) as f64;
+            let wait = (loader.waited - window_wait).as_secs_f64() / window_n.max(1) as f64;
+            let mut rec = serde_json::Map::new();
+            rec.insert("step".into(), done.into());
+            rec.insert("epoch".into(), (step / per_epoch).into());
+            rec.insert(
+                "phase".into(),
+                (if warm { "warmup" } else { "full" }).into(),
+            );
+            for (k, v) in &rep.losses {
+                rec.insert((*k).into(), serde_json::json!(v));
+            }
+            rec.insert("lr".into(), cfg.train.lr.into());
+            rec.insert("sec_per_step".into(), serde_json::json!(secs));
+            rec.insert("data_wait_s".into(), serde_json::json!(wait));
+            rec.insert("steps_s".into(), serde_json::json!(rep.step_s));
+            writeln!(metrics, "{}", serde_json::Value::Object(rec))?;
+            metrics.flush()?;
+            window_t = Instant::now();
+            window_n = 0;
+            window_wait = loader.waited;
+        }
+        if cfg.train.sample_every > 0 && (done % cfg.train.sample_every == 0 || done == total) {
+            let path = run.join("samples").join(format!("step-{done:08}.png"));
+            sample_grid(&trainer, &a, &b)
+                .and_then(|c| c.save(&path))
+                .context("writing sample grid")?;
+        }
+        let stopping = stop.load(Ordering::SeqCst);
+        if done % cfg.train.checkpoint_every == 0 || done == total || stopping {
+            last_ckpt = Some(trainer.save(run, done / per_epoch)?);
+        }
+        if stopping {
+            bar.abandon_with_message("interrupted");
+            tracing::warn!(
+                "stopped at step {done}; resume with --resume {}",
+                run.display()
+            );
+            break;
+        }
+    }
+    bar.finish();
+    let skipped = loader.skipped.load(Ordering::Relaxed);
+    if skipped > 0 {
+        tracing::warn!("skipped {skipped} unreadable samples (--skip-bad)");
+    }
+    if last_ckpt.is_none()
+        || last_ckpt
+            .as_ref()
+            .is_some_and(|p| !p.ends_with(format!("step-{:08}", trainer.step)))
+    {
+        last_ckpt = Some(trainer.save(run, trainer.step / per_epoch)?);
+    }
+    if let Err(e) = plot_metrics(run) {
+        tracing::warn!("could not draw the loss curves: {e:#}");
+    }
+    let ckpt = last_ckpt.unwrap();
+    tracing::info!("checkpoint {}", ckpt.display());
+    Ok(ckpt)
+}
+
+/// Up to 4 rows of: left VIS, fake NIR, right NIR, fake VIS, left disparity (colour, shared range).
+pub fn sample_grid(trainer: &Trainer, a: &Tensor, b: &Tensor) -> Result<draw::Canvas> {
+    let n = a.size()[0].min(4);
+    let (a, b) = (a.narrow(0, 0, n), b.narrow(0, 0, n));
+    let (h, w) = (a.size()[2], a.size()[3]);
+    let (fake_b, fake_a, disp) = tch::no_grad(|| {
+        let (fb, fa) = match trainer.nets.stn.as_ref() {
+            Some(stn) => (Some(stn.to_b(&a)), Some(stn.to_a(&b))),
+            None => (None, None),
+        };
+        let d = trainer.predict(&a, &b);
+        (fb, fa, finest_pixels(&d, h, w))
+    });
+    let disp_img = Image::from_tensor(&disp.view([n, h, w]))?;
+    let range = draw::finite_range(&disp_img.data);
+    let mut rows = vec![];
+    for i in 0..n {
+        let img = |t: &Tensor| Image::from_tensor(&to_unit(&t.get(i)));
+        let grey = |w: usize, h: usize| Image::new(3, h, w);
+        let mut row = vec![img(&a)?];
+        row.push(match &fake_b {
+            Some(t) => img(t)?,
+            None => grey(w as usize, h as usize),
+        });
+        row.push(img(&b)?);
+        row.push(match &fake_a {
+            Some(t) => img(t)?,
+            None => grey(w as usize, h as usize),
+        });
+        let plane = (w * h) as usize;
+        let vals = &disp_img.data[i as usize * plane..(i as usize + 1) * plane];
+        row.push(draw::colorize(vals, w as usize, h as usize, range));
+        rows.push(row);
+    }
+    let title = format!("DISP {:.1}-{:.1} PX", range.0, range.1);
+    Ok(draw::image_grid(
+        &["LEFT VIS", "FAKE NIR", "RIGHT NIR", "FAKE VIS", &title],
+        &rows,
+    ))
+}
+
+/// Draws `loss_curves.png` from the run's `metrics.jsonl`.
+pub fn plot_metrics(run: &Path) -> Result<PathBuf> {
+    let text = std::fs::read_to_string(run.join(METRICS_FILE))?;
+    let mut names: Vec<String> = vec![];
+    let mut series: std::collections::BTreeMap<String, Vec<(f64, f64)>> = Default::default();
+    for line in text.lines() {
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
+            continue;
+        };
+        let step = v["step"].as_f64().unwrap_or(0.0);
+        if let Some(obj) = v.as_object() {
+            for (k, val) in obj {
+                if ["step", "epoch", "phase", "lr", "steps_s", "data_wait_s"].contains(&k.as_str())
+                {
+                    continue;
+                }
+                if let Some(x) = val.as_f64() {
+                    if !names.contains(k) {
+                        names.push(k.clone());
+                    }
+                    series.entry(k.clone()).or_default().push((step, x));
+                }
+            }
+        }
+    }
+    let list: Vec<(String, Vec<(f64, f64)>)> = names
+        .iter()
+        .map(|n| (n.clone(), series.remove(n).unwrap_or_default()))
+        .collect();
+    let path = run.join("loss_curves.png");
+    draw::plot_curves(&list).save(&path)?;
+    Ok(path)
+}

@@ -1,0 +1,72 @@
+//! `xstereo simulate`: cross-spectral stereo data with exact ground truth, in the folder layout.
+//! `render` replaces the right view of any RGB stereo set with its NIR rendering under the cubic
+//! RGB->NIR model (geometry and ground truth untouched); `procedural` writes procedural scenes.
+
+use crate::data::folder::FolderSource;
+use crate::data::nir::NirModel;
+use crate::data::{procedural, PairSource};
+use crate::io::{write_pfm, write_png};
+use anyhow::{Context, Result};
+use std::path::Path;
+
+/// Renders every scene of the folder layout under `input` into `out`; returns the scene count.
+pub fn render(
+    input: &Path,
+    out: &Path,
+    model: &NirModel,
+    mut progress: impl FnMut(&str),
+) -> Result<usize> {
+    let src = FolderSource::open(input)?;
+    for i in 0..src.len() {
+        let p = src.load(i)?;
+        let dir = out.join(&p.name);
+        std::fs::create_dir_all(&dir)
+            .with_context(|| format!("cannot create {}", dir.display()))?;
+        write_png(&dir.join("left.png"), &p.left.to_rgb())?;
+        write_png(&dir.join("right.png"), &model.render(&p.right))?;
+        if let Some(d) = &p.disp {
+            write_pfm(&dir.join("disp.pfm"), d)?;
+        }
+        let meta_in = src.entries[i].left.with_file_name("meta.json");
+        let mut meta = serde_json::json!({
+            "rendered_by": "xstereo simulate render",
+            "right": "NIR rendering of the original right view under the cubic RGB->NIR model fitted on EPFL RGB-NIR 'country' (held-out R^2 0.585)",
+            "left": "original left view (VIS)",
+        });
+        if let Ok(text) = std::fs::read_to_string(&meta_in) {
+            if let Ok(orig) = serde_json::from_str::<serde_json::Value>(&text) {
+                meta["original"] = orig;
+            }
+        }
+        std::fs::write(dir.join("meta.json"), serde_json::to_string_pretty(&meta)?)?;
+        progress(&p.name);
+    }
+    Ok(src.len())
+}
+
+/// Writes `count` procedural scenes of `w` x `h` from `seed` into `out/<name>/`.
+pub fn procedural(
+    count: usize,
+    w: usize,
+    h: usize,
+    seed: u64,
+    out: &Path,
+    mut progress: impl FnMut(&str),
+) -> Result<()> {
+    for i in 0..count {
+        let p = procedural::scene(seed, i as u64, w, h);
+        let dir = out.join(&p.name);
+        write_png(&dir.join("left.png"), &p.left)?;
+        write_png(&dir.join("right.png"), &p.right)?;
+        write_pfm(&dir.join("disp.pfm"), p.disp.as_ref().unwrap())?;
+        let meta = serde_json::json!({
+            "source": "xstereo simulate procedural",
+            "seed": seed, "index": i, "width": w, "height": h,
+            "ground_truth": "dense, exact (left view, pixels, d = x_left - x_right)",
+            "left": "VIS", "right": "NIR (1 channel)",
+        });
+        std::fs::write(dir.join("meta.json"), serde_json::to_string_pretty(&meta)?)?;
+        progress(&p.name);
+    }
+    Ok(())
+}

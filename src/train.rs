@@ -1,0 +1,450 @@
+//! The paper's iterative optimisation (section "Iterative Optimization", Fig. 3). Each iteration takes
+//! one batch of cross-spectral pairs and runs four steps, each on its own Adam:
+//!   1. D_A, D_B on L_D (LSGAN), fakes detached and drawn through a 50-image history pool;
+//!   2. F, G_A, G_B on L_G = lambda_c L_cyc + lambda_r L_rec + lambda_a L_adv, discriminators frozen;
+//!   3. the SMN on L_SMN, its inputs and supervision the STN's outputs, detached (STN frozen);
+//!   4. F, G_A, G_B on the auxiliary loss, the SMN's disparity detached (SMN frozen).
+//! Warm-up iterations run steps 1-2 only. The STN's inputs are flipped horizontally with probability
+//! flip_prob (each image on its own); the SMN's never (a flip breaks the stereo geometry).
+//! This is the only module that freezes, detaches and steps optimisers.
+
+use crate::adam::Adam;
+use crate::checkpoint::{self, TrainState};
+use crate::config::{Config, SmnInput, Supervision, Translator};
+use crate::losses::{self, SmnWeights};
+use crate::models::{DispNet, Disparities, Networks};
+use crate::pool::ImagePool;
+use crate::rng::Rng;
+use anyhow::{bail, Result};
+use std::collections::HashMap;
+use std::path::Path;
+use std::time::Instant;
+use tch::nn::Module;
+use tch::{Device, Kind, Tensor};
+
+/// Loss values of one iteration, by name, and seconds spent in each step.
+#[derive(Debug, Clone, Default)]
+pub struct StepReport {
+    pub losses: Vec<(&'static str, f64)>,
+    /// Seconds of steps 1..4 (0 for a step that did not run).
+    pub step_s: [f64; 4],
+}
+
+pub struct Trainer {
+    pub cfg: Config,
+    pub device: Device,
+    pub nets: Networks,
+    pub opt_d: Option<Adam>,
+    pub opt_g: Option<Adam>,
+    pub opt_s: Adam,
+    pub opt_aux: Option<Adam>,
+    pub pool_a: ImagePool,
+    pub pool_b: ImagePool,
+    pub rng: Rng,
+    pub seed: u64,
+    /// Iterations done.
+    pub step: u64,
+    /// Synchronise CUDA at step boundaries so that step timings are true (for `bench`).
+    pub sync_timing: bool,
+}
+
+fn value(t: &Tensor) -> f64 {
+    t.double_value(&[])
+}
+
+fn check_finite(name: &str, v: f64, step: u64) -> Result<()> {
+    if !v.is_finite() {
+        bail!("non-finite loss at step {step}: {name} = {v}; stopping (the last good checkpoint is kept)");
+    }
+    Ok(())
+}
+
+/// Flips each image of `x` [N,C,H,W] horizontally with probability p.
+fn random_flip(x: &Tensor, p: f64, rng: &mut Rng) -> Tensor {
+    if p <= 0.0 {
+        return x.shallow_clone();
+    }
+    let n = x.size()[0];
+    let flags: Vec<bool> = (0..n).map(|_| rng.uniform() < p).collect();
+    if !flags.iter().any(|f| *f) {
+        return x.shallow_clone();
+    }
+    let mask = Tensor::from_slice(&flags)
+        .to_device(x.device())
+        .view([n, 1, 1, 1]);
+    x.flip([3]).where_self(&mask, x)
+}
+
+/// [-1, 1] -> [0, 1].
+pub fn to_unit(x: &Tensor) -> Tensor {
+    (x + 1.0) * 0.5
+}
+
+impl Trainer {
+    /// Builds the networks (seeded) and one Adam per step.
+    pub fn new(cfg: &Config, device: Device, seed: u64) -> Self {
+        tch::manual_seed(seed as i64);
+        let nets = Networks::new(cfg, device);
+        let t = &cfg.train;
+        let gan = (t.gan_beta1, t.gan_beta2);
+        let has_stn = nets.stn.is_some();
+        let opt_d = has_stn.then(|| Adam::new("d", &nets.disc_vs, t.lr, gan, t.adam_eps));
+        let opt_g = has_stn.then(|| Adam::new("g", &nets.stn_vs, t.lr, gan, t.adam_eps));
+        let opt_aux = (has_stn && cfg.loss.aux)
+            .then(|| Adam::new("aux", &nets.stn_vs, t.lr, gan, t.adam_eps));
+        let opt_s = Adam::new(
+            "s",
+            &nets.smn_vs,
+            t.lr,
+            (t.smn_beta1, t.smn_beta2),
+            t.adam_eps,
+        );
+        Trainer {
+            cfg: cfg.clone(),
+            device,
+            nets,
+            opt_d,
+            opt_g,
+            opt_s,
+            opt_aux,
+            pool_a: ImagePool::new(cfg.loss.pool_size),
+            pool_b: ImagePool::new(cfg.loss.pool_size),
+            rng: Rng::derive(seed, &[0x7A1A]),
+            seed,
+            step: 0,
+            sync_timing: false,
+        }
+    }
+
+    fn smn_weights(&self) -> SmnWeights {
+        let l = &self.cfg.loss;
+        SmnWeights {
+            alpha_ap: l.alpha_ap,
+            alpha_ds: l.alpha_ds,
+            alpha_lr: l.alpha_lr,
+            ssim_alpha: l.ssim_alpha,
+            window: l.ssim_window,
+            scales: l.scales,
+        }
+    }
+
+    fn optimisers(&mut self) -> Vec<&mut Adam> {
+        let mut v: Vec<&mut Adam> = vec![];
+        if let Some(o) = self.opt_d.as_mut() {
+            v.push(o);
+        }
+        if let Some(o) = self.opt_g.as_mut() {
+            v.push(o);
+        }
+        v.push(&mut self.opt_s);
+        if let Some(o) = self.opt_aux.as_mut() {
+            v.push(o);
+        }
+        v
+    }
+
+    fn lap(&self, t0: &mut Instant) -> f64 {
+        if self.sync_timing {
+            if let Device::Cuda(i) = self.device {
+                tch::Cuda::synchronize(i as i64);
+            }
+        }
+        let s = t0.elapsed().as_secs_f64();
+        *t0 = Instant::now();
+        s
+    }
+
+    /// The SMN's input for left VIS `a` and right NIR `b` (both [-1, 1], 3 channels), given the
+    /// STN's translations (detached here: no gradient flows from the SMN into the STN).
+    pub fn smn_input(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        fake_nir_l: Option<&Tensor>,
+        fake_vis_r: Option<&Tensor>,
+    ) -> Tensor {
+        match self.cfg.model.smn_input {
+            SmnInput::Ori => DispNet::prepare_input(a, b),
+            SmnInput::Concat => {
+                let (fb, fa) = (
+                    fake_nir_l.expect("concat needs the STN").detach(),
+                    fake_vis_r.expect("concat needs the STN").detach(),
+                );
+                DispNet::prepare_input(&Tensor::cat(&[a, &fb], 1), &Tensor::cat(&[&fa, b], 1))
+            }
+        }
+    }
+
+    /// Whether the SMN part of this config needs the STN's translations.
+    fn needs_translations(&self) -> bool {
+        self.nets.stn.is_some()
+            && (self.cfg.model.smn_input == SmnInput::Concat
+                || self.cfg.loss.supervision != Supervision::Cross
+                || self.cfg.loss.aux)
+    }
+
+    /// One iteration on a batch: left VIS, right NIR, [N,3,H,W] in [-1, 1], on the trainer's device.
+    pub fn train_step(&mut self, a: &Tensor, b: &Tensor, warmup: bool) -> Result<StepReport> {
+        let mut rep = StepReport::default();
+        let step = self.step;
+        let mut t0 = Instant::now();
+        let flip_p = self.cfg.train.flip_prob;
+        if let Some(stn) = self.nets.stn.as_ref() {
+            let l = &self.cfg.loss;
+            let a_in = random_flip(a, flip_p, &mut self.rng);
+            let b_in = random_flip(b, flip_p, &mut self.rng);
+            let out = stn.gan_forward(&a_in, &b_in);
+            let (d_a, d_b) = (
+                self.nets.d_a.as_ref().unwrap(),
+                self.nets.d_b.as_ref().unwrap(),
+            );
+
+            // Step 1: the discriminators, on fakes from the history pools.
+            let opt_d = self.opt_d.as_mut().unwrap();
+            opt_d.zero_grad();
+            let pooled_a = self.pool_a.query(&out.fake_a.detach(), &mut self.rng);
+            let pooled_b = self.pool_b.query(&out.fake_b.detach(), &mut self.rng);
+            let loss_d_a = losses::lsgan_d(&d_a.forward(&a_in), &d_a.forward(&pooled_a));
+            let loss_d_b = losses::lsgan_d(&d_b.forward(&b_in), &d_b.forward(&pooled_b));
+            let loss_d = (&loss_d_a + &loss_d_b) * l.lambda_d;
+            let vd = value(&loss_d);
+            check_finite("d", vd, step)?;
+            loss_d.backward();
+            opt_d.step();
+            rep.losses.push(("d", vd));
+            rep.step_s[0] = self.lap(&mut t0);
+
+            // Step 2: the translators, discriminators frozen.
+            self.nets.disc_vs.freeze();
+            let opt_g = self.opt_g.as_mut().unwrap();
+            opt_g.zero_grad();
+            let adv = losses::lsgan_g(&d_a.forward(&out.fake_a))
+                + losses::lsgan_g(&d_b.forward(&out.fake_b));
+            let cyc = losses::l1(&out.cyc_a, &a_in) + losses::l1(&out.cyc_b, &b_in);
+            let mut loss_g = &adv * l.lambda_a + &cyc * l.lambda_c;
+            if let Some((rec_a, rec_b)) = &out.rec {
+                let rec = losses::l1(rec_a, &a_in) + losses::l1(rec_b, &b_in);
+                rep.losses.push(("g_rec", value(&rec)));
+                loss_g = loss_g + rec * l.lambda_r;
+            }
+            let vg = value(&loss_g);
+            rep.losses.push(("g_adv", value(&adv)));
+            rep.losses.push(("g_cyc", value(&cyc)));
+            rep.losses.push(("g", vg));
+            let r = check_finite("g", vg, step);
+            if r.is_ok() {
+                loss_g.backward();
+                opt_g.step();
+            }
+            self.nets.disc_vs.unfreeze();
+            r?;
+            rep.step_s[1] = self.lap(&mut t0);
+        }
+        if warmup && self.nets.stn.is_some() {
+            self.step += 1;
+            return Ok(rep);
+        }
+
+        // Step 3: the SMN, on the STN's translations of the unflipped views (detached).
+        let aux = self.opt_aux.is_some();
+        let (fake_nir_l, fake_vis_r) = if self.needs_translations() {
+            let stn = self.nets.stn.as_ref().unwrap();
+            // With the auxiliary loss on, keep the graph: step 4 trains the STN through these outputs
+            // (the STN's weights do not change in step 3). Otherwise no graph is built.
+            let run = || (stn.to_b(a), stn.to_a(b));
+            let (fb, fa) = if aux { run() } else { tch::no_grad(run) };
+            (Some(fb), Some(fa))
+        } else {
+            (None, None)
+        };
+        self.opt_s.zero_grad();
+        let x = self.smn_input(a, b, fake_nir_l.as_ref(), fake_vis_r.as_ref());
+        let disp = self.nets.smn.forward(&x);
+        let (sup_l, sup_r) = self.supervision(a, b, fake_nir_l.as_ref(), fake_vis_r.as_ref());
+        let sl = losses::smn_loss(&disp, &sup_l, &sup_r, &self.smn_weights());
+        let vs = value(&sl.total);
+        check_finite("smn", vs, step)?;
+        sl.total.backward();
+        self.opt_s.step();
+        rep.losses.extend([
+            ("smn", vs),
+            ("smn_ap", value(&sl.ap)),
+            ("smn_ds", value(&sl.ds)),
+            ("smn_lr", value(&sl.lr)),
+        ]);
+        rep.step_s[2] = self.lap(&mut t0);
+
+        // Step 4: the STN on the auxiliary loss, the disparity detached (SMN frozen).
+        if let (Some(opt_aux), Some(fb), Some(fa)) = (
+            self.opt_aux.as_mut(),
+            fake_nir_l.as_ref(),
+            fake_vis_r.as_ref(),
+        ) {
+            opt_aux.zero_grad();
+            let (h, w) = (a.size()[2], a.size()[3]);
+            let px =
+                |d: Tensor| d.detach().upsample_bilinear2d([h, w], false, None, None) * w as f64;
+            let (d_l, d_r) = (px(disp.left(0)), px(disp.right(0)));
+            let loss = losses::aux_loss(fb, b, fa, a, &d_l, &d_r, self.cfg.loss.alpha_aux);
+            let va = value(&loss);
+            check_finite("aux", va, step)?;
+            loss.backward();
+            opt_aux.step();
+            rep.losses.push(("aux", va));
+            rep.step_s[3] = self.lap(&mut t0);
+        }
+        self.step += 1;
+        Ok(rep)
+    }
+
+    /// The images the SMN's appearance term compares, in [0, 1] (config `loss.supervision`).
+    fn supervision(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        fb: Option<&Tensor>,
+        fa: Option<&Tensor>,
+    ) -> (Tensor, Tensor) {
+        let fb = || fb.expect("supervision needs the STN").detach();
+        let fa = || fa.expect("supervision needs the STN").detach();
+        let (l, r) = match self.cfg.loss.supervision {
+            Supervision::Nir => (fb(), b.shallow_clone()),
+            Supervision::Vis => (a.shallow_clone(), fa()),
+            Supervision::Both => (Tensor::cat(&[a, &fb()], 1), Tensor::cat(&[&fa(), b], 1)),
+            Supervision::Cross => (a.shallow_clone(), b.shallow_clone()),
+        };
+        (to_unit(&l), to_unit(&r))
+    }
+
+    /// Forward pass for inference: the SMN's disparities for a batch, no graph.
+    pub fn predict(&self, a: &Tensor, b: &Tensor) -> Disparities {
+        predict(&self.nets, &self.cfg, a, b)
+    }
+
+    pub fn state(&self, epoch: u64) -> TrainState {
+        let mut steps = HashMap::new();
+        for o in [
+            self.opt_d.as_ref(),
+            self.opt_g.as_ref(),
+            Some(&self.opt_s),
+            self.opt_aux.as_ref(),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            steps.insert(o.name.clone(), o.t);
+        }
+        TrainState {
+            step: self.step,
+            epoch,
+            seed: self.seed,
+            data_position: self.step,
+            rng_state: self.rng.state,
+            optim_steps: steps,
+            xstereo_version: env!("CARGO_PKG_VERSION").to_string(),
+            libtorch: "2.11.0".to_string(),
+        }
+    }
+
+    pub fn save(&self, run: &Path, epoch: u64) -> Result<std::path::PathBuf> {
+        let mut optim = vec![];
+        for o in [
+            self.opt_d.as_ref(),
+            self.opt_g.as_ref(),
+            Some(&self.opt_s),
+            self.opt_aux.as_ref(),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            optim.extend(o.state());
+        }
+        let mut pool = vec![];
+        for (name, p) in [("a", &self.pool_a), ("b", &self.pool_b)] {
+            for (i, t) in p.images.iter().enumerate() {
+                pool.push((format!("pool_{name}.{i:04}"), t.shallow_clone()));
+            }
+        }
+        let state = self.state(epoch);
+        let extra = checkpoint::Extra {
+            state: &state,
+            config: &self.cfg,
+            optim,
+            pool,
+        };
+        checkpoint::save(run, &self.nets, &extra, self.cfg.train.keep_checkpoints)
+    }
+
+    /// Restores networks, optimisers, pools, RNG and step from a checkpoint folder.
+    pub fn restore(&mut self, ckpt: &Path) -> Result<TrainState> {
+        let state = checkpoint::read_state(ckpt)?;
+        checkpoint::load_networks(&self.nets, ckpt)?;
+        let optim = checkpoint::read_tensors(&ckpt.join(checkpoint::OPTIM_FILE))?;
+        for o in self.optimisers() {
+            let t = *state.optim_steps.get(&o.name).unwrap_or(&0);
+            o.load_state(&optim, t)
+                .map_err(|e| e.context(format!("checkpoint {}", ckpt.display())))?;
+        }
+        let pools = checkpoint::read_tensors(&ckpt.join(checkpoint::POOL_FILE))?;
+        let device = self.device;
+        for (name, pool) in [("a", &mut self.pool_a), ("b", &mut self.pool_b)] {
+            let mut keys: Vec<&String> = pools
+                .keys()
+                .filter(|k| k.starts_with(&format!("pool_{name}.")))
+                .collect();
+            keys.sort();
+            pool.images = keys
+                .into_iter()
+                .map(|k| pools[k].to_device(device))
+                .collect();
+        }
+        self.rng.state = state.rng_state;
+        self.step = state.step;
+        Ok(state)
+    }
+}
+
+/// The SMN's disparities for left VIS `a` and right NIR `b` ([N,3,H,W] in [-1, 1]), without gradients.
+pub fn predict(nets: &Networks, cfg: &Config, a: &Tensor, b: &Tensor) -> Disparities {
+    tch::no_grad(|| {
+        let x = match (cfg.model.smn_input, nets.stn.as_ref()) {
+            (SmnInput::Concat, Some(stn)) => DispNet::prepare_input(
+                &Tensor::cat(&[a, &stn.to_b(a)], 1),
+                &Tensor::cat(&[&stn.to_a(b), b], 1),
+            ),
+            _ => DispNet::prepare_input(a, b),
+        };
+        nets.smn.forward(&x)
+    })
+}
+
+/// Iterations in all and in warm-up, for a dataset of `len` pairs (config `train`).
+pub fn budget(cfg: &Config, len: usize) -> (u64, u64) {
+    let t = &cfg.train;
+    if t.iterations > 0 {
+        let warm = if cfg.model.translator == Translator::None {
+            0
+        } else {
+            t.warmup_iterations
+        };
+        return (t.iterations, warm);
+    }
+    let per_epoch = crate::data::loader::batches_per_epoch(len, t.batch);
+    let warm_epochs = if cfg.model.translator == Translator::None {
+        0
+    } else {
+        t.warmup_epochs as u64
+    };
+    (
+        (warm_epochs + t.epochs as u64) * per_epoch,
+        warm_epochs * per_epoch,
+    )
+}
+
+/// Disparity in pixels of a `w`-wide image from the finest prediction (fraction of width), [N,1,h,w].
+pub fn finest_pixels(disp: &Disparities, h: i64, w: i64) -> Tensor {
+    disp.left(0)
+        .upsample_bilinear2d([h, w], false, None, None)
+        .to_kind(Kind::Float)
+        * w as f64
+}
