@@ -12,6 +12,7 @@ use crate::adam::Adam;
 use crate::checkpoint::{self, TrainState};
 use crate::config::{Config, SmnInput, Supervision, Translator};
 use crate::losses::{self, SmnWeights};
+use crate::models::translator::GanOutputs;
 use crate::models::{DispNet, Disparities, Networks};
 use crate::pool::ImagePool;
 use crate::rng::Rng;
@@ -28,6 +29,21 @@ pub struct StepReport {
     pub losses: Vec<(&'static str, f64)>,
     /// Seconds of steps 1..4 (0 for a step that did not run).
     pub step_s: [f64; 4],
+}
+
+/// The STN's outputs for steps 1-2 and the (flipped) inputs they came from.
+pub struct GanPass {
+    pub a_in: Tensor,
+    pub b_in: Tensor,
+    pub out: GanOutputs,
+}
+
+/// What step 3 leaves for step 4: the disparities and the STN's translations (with their graph when
+/// the auxiliary loss is on).
+pub struct SmnPass {
+    pub disp: Disparities,
+    pub fake_nir_l: Option<Tensor>,
+    pub fake_vis_r: Option<Tensor>,
 }
 
 pub struct Trainer {
@@ -184,73 +200,93 @@ impl Trainer {
     }
 
     /// One iteration on a batch: left VIS, right NIR, [N,3,H,W] in [-1, 1], on the trainer's device.
+    /// Warm-up iterations run steps 1-2 only (a config without a translator has no warm-up).
     pub fn train_step(&mut self, a: &Tensor, b: &Tensor, warmup: bool) -> Result<StepReport> {
         let mut rep = StepReport::default();
-        let step = self.step;
         let mut t0 = Instant::now();
-        let flip_p = self.cfg.train.flip_prob;
-        if let Some(stn) = self.nets.stn.as_ref() {
-            let l = &self.cfg.loss;
-            let a_in = random_flip(a, flip_p, &mut self.rng);
-            let b_in = random_flip(b, flip_p, &mut self.rng);
-            let out = stn.gan_forward(&a_in, &b_in);
-            let (d_a, d_b) = (
-                self.nets.d_a.as_ref().unwrap(),
-                self.nets.d_b.as_ref().unwrap(),
-            );
-
-            // Step 1: the discriminators, on fakes from the history pools.
-            let opt_d = self.opt_d.as_mut().unwrap();
-            opt_d.zero_grad();
-            let pooled_a = self.pool_a.query(&out.fake_a.detach(), &mut self.rng);
-            let pooled_b = self.pool_b.query(&out.fake_b.detach(), &mut self.rng);
-            let loss_d_a = losses::lsgan_d(&d_a.forward(&a_in), &d_a.forward(&pooled_a));
-            let loss_d_b = losses::lsgan_d(&d_b.forward(&b_in), &d_b.forward(&pooled_b));
-            let loss_d = (&loss_d_a + &loss_d_b) * l.lambda_d;
-            let vd = value(&loss_d);
-            check_finite("d", vd, step)?;
-            loss_d.backward();
-            opt_d.step();
-            rep.losses.push(("d", vd));
+        if let Some(pass) = self.gan_forward(a, b) {
+            self.step_discriminators(&pass, &mut rep)?;
             rep.step_s[0] = self.lap(&mut t0);
-
-            // Step 2: the translators, discriminators frozen.
-            self.nets.disc_vs.freeze();
-            let opt_g = self.opt_g.as_mut().unwrap();
-            opt_g.zero_grad();
-            let adv = losses::lsgan_g(&d_a.forward(&out.fake_a))
-                + losses::lsgan_g(&d_b.forward(&out.fake_b));
-            let cyc = losses::l1(&out.cyc_a, &a_in) + losses::l1(&out.cyc_b, &b_in);
-            let mut loss_g = &adv * l.lambda_a + &cyc * l.lambda_c;
-            if let Some((rec_a, rec_b)) = &out.rec {
-                let rec = losses::l1(rec_a, &a_in) + losses::l1(rec_b, &b_in);
-                rep.losses.push(("g_rec", value(&rec)));
-                loss_g = loss_g + rec * l.lambda_r;
-            }
-            let vg = value(&loss_g);
-            rep.losses.push(("g_adv", value(&adv)));
-            rep.losses.push(("g_cyc", value(&cyc)));
-            rep.losses.push(("g", vg));
-            let r = check_finite("g", vg, step);
-            if r.is_ok() {
-                loss_g.backward();
-                opt_g.step();
-            }
-            self.nets.disc_vs.unfreeze();
-            r?;
+            self.step_translators(&pass, &mut rep)?;
             rep.step_s[1] = self.lap(&mut t0);
+            if warmup {
+                self.step += 1;
+                return Ok(rep);
+            }
         }
-        if warmup && self.nets.stn.is_some() {
-            self.step += 1;
-            return Ok(rep);
+        let smn = self.step_smn(a, b, &mut rep)?;
+        rep.step_s[2] = self.lap(&mut t0);
+        if self.opt_aux.is_some() {
+            self.step_aux(a, b, &smn, &mut rep)?;
+            rep.step_s[3] = self.lap(&mut t0);
         }
+        self.step += 1;
+        Ok(rep)
+    }
 
-        // Step 3: the SMN, on the STN's translations of the unflipped views (detached).
+    /// The STN's forward pass for the GAN steps, on randomly flipped inputs (None without an STN).
+    pub fn gan_forward(&mut self, a: &Tensor, b: &Tensor) -> Option<GanPass> {
+        let stn = self.nets.stn.as_ref()?;
+        let p = self.cfg.train.flip_prob;
+        let a_in = random_flip(a, p, &mut self.rng);
+        let b_in = random_flip(b, p, &mut self.rng);
+        let out = stn.gan_forward(&a_in, &b_in);
+        Some(GanPass { a_in, b_in, out })
+    }
+
+    /// Step 1: D_A, D_B on L_D, the fakes detached and drawn through the history pools.
+    pub fn step_discriminators(&mut self, pass: &GanPass, rep: &mut StepReport) -> Result<()> {
+        let (d_a, d_b) = (self.nets.d_a.as_ref().unwrap(), self.nets.d_b.as_ref().unwrap());
+        let opt = self.opt_d.as_mut().unwrap();
+        opt.zero_grad();
+        let pooled_a = self.pool_a.query(&pass.out.fake_a.detach(), &mut self.rng);
+        let pooled_b = self.pool_b.query(&pass.out.fake_b.detach(), &mut self.rng);
+        let loss_d_a = losses::lsgan_d(&d_a.forward(&pass.a_in), &d_a.forward(&pooled_a));
+        let loss_d_b = losses::lsgan_d(&d_b.forward(&pass.b_in), &d_b.forward(&pooled_b));
+        let loss = (loss_d_a + loss_d_b) * self.cfg.loss.lambda_d;
+        let v = value(&loss);
+        check_finite("d", v, self.step)?;
+        loss.backward();
+        opt.step();
+        rep.losses.push(("d", v));
+        Ok(())
+    }
+
+    /// Step 2: F, G_A, G_B on L_G = lambda_c L_cyc + lambda_r L_rec + lambda_a L_adv, D frozen.
+    pub fn step_translators(&mut self, pass: &GanPass, rep: &mut StepReport) -> Result<()> {
+        let l = &self.cfg.loss;
+        let (d_a, d_b) = (self.nets.d_a.as_ref().unwrap(), self.nets.d_b.as_ref().unwrap());
+        let out = &pass.out;
+        self.nets.disc_vs.freeze();
+        let opt = self.opt_g.as_mut().unwrap();
+        opt.zero_grad();
+        let adv = losses::lsgan_g(&d_a.forward(&out.fake_a)) + losses::lsgan_g(&d_b.forward(&out.fake_b));
+        let cyc = losses::l1(&out.cyc_a, &pass.a_in) + losses::l1(&out.cyc_b, &pass.b_in);
+        let mut loss = &adv * l.lambda_a + &cyc * l.lambda_c;
+        if let Some((rec_a, rec_b)) = &out.rec {
+            let rec = losses::l1(rec_a, &pass.a_in) + losses::l1(rec_b, &pass.b_in);
+            rep.losses.push(("g_rec", value(&rec)));
+            loss = loss + rec * l.lambda_r;
+        }
+        let v = value(&loss);
+        rep.losses.extend([("g_adv", value(&adv)), ("g_cyc", value(&cyc)), ("g", v)]);
+        let r = check_finite("g", v, self.step);
+        if r.is_ok() {
+            loss.backward();
+            opt.step();
+        }
+        self.nets.disc_vs.unfreeze();
+        r
+    }
+
+    /// Step 3: the SMN on L_SMN, its inputs and supervision the STN's translations of the unflipped
+    /// views, detached (no gradient reaches the STN).
+    pub fn step_smn(&mut self, a: &Tensor, b: &Tensor, rep: &mut StepReport) -> Result<SmnPass> {
         let aux = self.opt_aux.is_some();
         let (fake_nir_l, fake_vis_r) = if self.needs_translations() {
             let stn = self.nets.stn.as_ref().unwrap();
             // With the auxiliary loss on, keep the graph: step 4 trains the STN through these outputs
-            // (the STN's weights do not change in step 3). Otherwise no graph is built.
+            // (its weights do not change in step 3). Otherwise no graph is built.
             let run = || (stn.to_b(a), stn.to_a(b));
             let (fb, fa) = if aux { run() } else { tch::no_grad(run) };
             (Some(fb), Some(fa))
@@ -262,39 +298,32 @@ impl Trainer {
         let disp = self.nets.smn.forward(&x);
         let (sup_l, sup_r) = self.supervision(a, b, fake_nir_l.as_ref(), fake_vis_r.as_ref());
         let sl = losses::smn_loss(&disp, &sup_l, &sup_r, &self.smn_weights());
-        let vs = value(&sl.total);
-        check_finite("smn", vs, step)?;
+        let v = value(&sl.total);
+        check_finite("smn", v, self.step)?;
         sl.total.backward();
         self.opt_s.step();
-        rep.losses.extend([
-            ("smn", vs),
-            ("smn_ap", value(&sl.ap)),
-            ("smn_ds", value(&sl.ds)),
-            ("smn_lr", value(&sl.lr)),
-        ]);
-        rep.step_s[2] = self.lap(&mut t0);
+        rep.losses.extend([("smn", v), ("smn_ap", value(&sl.ap)), ("smn_ds", value(&sl.ds)), ("smn_lr", value(&sl.lr))]);
+        Ok(SmnPass { disp, fake_nir_l, fake_vis_r })
+    }
 
-        // Step 4: the STN on the auxiliary loss, the disparity detached (SMN frozen).
-        if let (Some(opt_aux), Some(fb), Some(fa)) = (
-            self.opt_aux.as_mut(),
-            fake_nir_l.as_ref(),
-            fake_vis_r.as_ref(),
-        ) {
-            opt_aux.zero_grad();
-            let (h, w) = (a.size()[2], a.size()[3]);
-            let px =
-                |d: Tensor| d.detach().upsample_bilinear2d([h, w], false, None, None) * w as f64;
-            let (d_l, d_r) = (px(disp.left(0)), px(disp.right(0)));
-            let loss = losses::aux_loss(fb, b, fa, a, &d_l, &d_r, self.cfg.loss.alpha_aux);
-            let va = value(&loss);
-            check_finite("aux", va, step)?;
-            loss.backward();
-            opt_aux.step();
-            rep.losses.push(("aux", va));
-            rep.step_s[3] = self.lap(&mut t0);
-        }
-        self.step += 1;
-        Ok(rep)
+    /// Step 4: F, G_A, G_B on the auxiliary loss, the SMN's finest disparity detached (SMN frozen).
+    pub fn step_aux(&mut self, a: &Tensor, b: &Tensor, smn: &SmnPass, rep: &mut StepReport) -> Result<()> {
+        let (Some(fb), Some(fa)) = (smn.fake_nir_l.as_ref(), smn.fake_vis_r.as_ref()) else {
+            bail!("step 4 needs the STN's translations")
+        };
+        let (h, w) = (a.size()[2], a.size()[3]);
+        let px = |d: Tensor| d.detach().upsample_bilinear2d([h, w], false, None, None) * w as f64;
+        let (d_l, d_r) = (px(smn.disp.left(0)), px(smn.disp.right(0)));
+        let alpha = self.cfg.loss.alpha_aux;
+        let opt = self.opt_aux.as_mut().unwrap();
+        opt.zero_grad();
+        let loss = losses::aux_loss(fb, b, fa, a, &d_l, &d_r, alpha);
+        let v = value(&loss);
+        check_finite("aux", v, self.step)?;
+        loss.backward();
+        opt.step();
+        rep.losses.push(("aux", v));
+        Ok(())
     }
 
     /// The images the SMN's appearance term compares, in [0, 1] (config `loss.supervision`).

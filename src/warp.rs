@@ -11,16 +11,17 @@ use tch::{Kind, Tensor};
 pub fn warp(img: &Tensor, disp: &Tensor, sign: f64) -> (Tensor, Tensor) {
     let size = img.size();
     let (n, h, w) = (size[0], size[2], size[3]);
-    let opts = (Kind::Float, img.device());
+    let kind = if img.kind() == Kind::Double { Kind::Double } else { Kind::Float };
+    let opts = (kind, img.device());
     let xs = Tensor::arange(w, opts).view([1, 1, 1, w]);
     let ys = Tensor::arange(h, opts).view([1, 1, h, 1]);
-    let x_src = xs + disp.to_kind(Kind::Float) * sign; // [N,1,H,W]
+    let x_src = xs + disp.to_kind(kind) * sign; // [N,1,H,W]
     let gx = &x_src * (2.0 / (w - 1).max(1) as f64) - 1.0;
     let gy = (ys * (2.0 / (h - 1).max(1) as f64) - 1.0).expand([n, 1, h, w], false);
     let grid = Tensor::cat(&[gx, gy], 1).permute([0, 2, 3, 1]); // [N,H,W,2] as (x, y)
     let warped = img.grid_sampler_2d(&grid, 0, 0, true);
     let inside = x_src.ge(0.0).logical_and(&x_src.le((w - 1) as f64));
-    (warped, inside.to_kind(Kind::Float).detach())
+    (warped, inside.to_kind(kind).detach())
 }
 
 /// Left view rebuilt from the right: I~l(x) = I_r(x - d_l(x)).

@@ -1,0 +1,126 @@
+//! The networks: output shapes at tiny sizes, the paper preset's parameter counts against the layer
+//! tables (arithmetic written out), and a safetensors round trip by variable name.
+
+mod common;
+use common::{max_abs_diff, tiny_with};
+use tch::nn::Module;
+use tch::{Device, Kind, Tensor};
+use xstereo::config::Config;
+use xstereo::models::{count_params, DispNet, Networks};
+
+fn conv(cin: i64, cout: i64, k: i64) -> i64 {
+    cin * cout * k * k + cout
+}
+
+#[test]
+fn shapes_of_every_network_at_tiny_sizes() {
+    for (translator, input) in [("fcyclegan", "concat"), ("cyclegan", "concat"), ("fcyclegan", "ori")] {
+        let cfg = tiny_with(&[&format!("model.translator=\"{translator}\""), &format!("model.smn_input=\"{input}\"")]);
+        let nets = Networks::new(&cfg, Device::Cpu);
+        let x = Tensor::rand([2, 3, 64, 128], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+        let stn = nets.stn.as_ref().unwrap();
+        let fb = stn.to_b(&x);
+        assert_eq!(fb.size(), vec![2, 3, 64, 128]);
+        assert!(fb.abs().max().double_value(&[]) <= 1.0, "generators end in tanh");
+        assert_eq!(stn.to_a(&x).size(), vec![2, 3, 64, 128]);
+        let g = stn.gan_forward(&x, &x);
+        assert_eq!(g.cyc_a.size(), vec![2, 3, 64, 128]);
+        assert_eq!(g.rec.is_some(), translator == "fcyclegan", "only F-cycleGAN has reconstructions");
+        // 70x70 PatchGAN: three stride-2 4x4 convs, two stride-1 4x4 convs (padding 1).
+        let s = nets.d_a.as_ref().unwrap().forward(&x).size();
+        assert_eq!(s, vec![2, 1, 64 / 8 - 2, 128 / 8 - 2]);
+        let half = Tensor::rand([2, if input == "concat" { 6 } else { 3 }, 64, 128], (Kind::Float, Device::Cpu));
+        let d = nets.smn.forward(&DispNet::prepare_input(&half, &half));
+        assert_eq!(d.scales.len(), 4);
+        for (i, t) in d.scales.iter().enumerate() {
+            assert_eq!(t.size(), vec![2, 2, 64 >> (i + 1), 128 >> (i + 1)], "scale {i}");
+            let (lo, hi) = (t.min().double_value(&[]), t.max().double_value(&[]));
+            assert!(lo >= 0.0 && hi <= 1.0, "disparity fraction clamped to [0, 1]: {lo}..{hi}");
+        }
+    }
+}
+
+#[test]
+fn paper_preset_parameter_counts_match_the_layer_tables() {
+    let nets = Networks::new(&Config::default(), Device::Cpu);
+    // F: c7s1-64 (3->64, 7x7), d128 (3x3), d256 (3x3), 4 residual blocks of two 3x3 256->256 convs.
+    let res = 2 * conv(256, 256, 3);
+    let f = conv(3, 64, 7) + conv(64, 128, 3) + conv(128, 256, 3) + 4 * res;
+    assert_eq!(f, 5_099_136);
+    // G: 4 residual blocks, ConvT 3x3 256->128, ConvT 3x3 128->64, c7s1 64->3.
+    let g = 4 * res + conv(256, 128, 3) + conv(128, 64, 3) + conv(64, 3, 7);
+    assert_eq!(g, 5_098_883);
+    // PatchGAN: 4x4 convs 3->64->128->256->512->1.
+    let d = conv(3, 64, 4) + conv(64, 128, 4) + conv(128, 256, 4) + conv(256, 512, 4) + conv(512, 1, 4);
+    assert_eq!(d, 2_764_737);
+    // DispNetS with 12 input channels: encoder, pr6, and per level upconv 4x4, iconv 3x3 over
+    // (upconv + 2 prediction + skip) channels, pr 3x3 -> 2.
+    let enc = conv(12, 64, 7)
+        + conv(64, 128, 5)
+        + conv(128, 256, 5)
+        + conv(256, 256, 3)
+        + conv(256, 512, 3)
+        + conv(512, 512, 3)
+        + conv(512, 512, 3)
+        + conv(512, 512, 3)
+        + conv(512, 1024, 3)
+        + conv(1024, 1024, 3);
+    let level = |prev: i64, up: i64, skip: i64| conv(prev, up, 4) + conv(up + 2 + skip, up, 3) + conv(up, 2, 3);
+    let smn = enc + conv(1024, 2, 3) + level(1024, 512, 512) + level(512, 256, 512) + level(256, 128, 256) + level(128, 64, 128) + level(64, 32, 64);
+    assert_eq!(smn, 42_368_268);
+    assert_eq!(count_params(&nets.stn_vs, "f"), f);
+    assert_eq!(count_params(&nets.stn_vs, "g_a"), g);
+    assert_eq!(count_params(&nets.stn_vs, "g_b"), g);
+    assert_eq!(count_params(&nets.disc_vs, "d_a"), d);
+    assert_eq!(count_params(&nets.disc_vs, "d_b"), d);
+    assert_eq!(count_params(&nets.smn_vs, "smn"), smn);
+    // Plain CycleGAN generator: c7s1-64, d128, d256, 9 residual blocks, u128, u64, c7s1-3.
+    let cyc = Networks::new(&Config::load(None, &[] as &[&std::path::Path], &["model.translator=\"cyclegan\"".into()]).unwrap(), Device::Cpu);
+    let full = conv(3, 64, 7) + conv(64, 128, 3) + conv(128, 256, 3) + 9 * res + conv(256, 128, 3) + conv(128, 64, 3) + conv(64, 3, 7);
+    assert_eq!(count_params(&cyc.stn_vs, "g_ab"), full);
+    assert_eq!(count_params(&cyc.stn_vs, "g_ba"), full);
+    // The `ori` SMN differs only in conv1's input channels (6 instead of 12).
+    let ori = Networks::new(&Config::load(None, &[] as &[&std::path::Path], &["model.smn_input=\"ori\"".into()]).unwrap(), Device::Cpu);
+    assert_eq!(count_params(&ori.smn_vs, "smn"), smn - 6 * 64 * 49);
+}
+
+#[test]
+fn initialisation_follows_the_paper() {
+    let nets = Networks::new(&Config::default(), Device::Cpu);
+    let vars = nets.stn_vs.variables();
+    let w = &vars["f.res0.conv1.weight"];
+    let std = w.std(true).double_value(&[]);
+    assert!((std - 0.02).abs() < 0.001, "STN weights ~ N(0, 0.02): std {std}");
+    assert_eq!(vars["f.res0.conv1.bias"].abs().sum(Kind::Float).double_value(&[]), 0.0);
+    let dv = nets.disc_vs.variables();
+    let std = dv["d_a.c256.weight"].std(true).double_value(&[]);
+    assert!((std - 0.02).abs() < 0.001, "D weights ~ N(0, 0.02): std {std}");
+    // Kaiming normal (fan-in, ReLU gain): std = sqrt(2 / fan_in); conv4b has fan-in 512 * 9.
+    let sv = nets.smn_vs.variables();
+    let std = sv["smn.conv4b.weight"].std(true).double_value(&[]);
+    let want = (2.0f64 / (512.0 * 9.0)).sqrt();
+    assert!((std - want).abs() / want < 0.02, "SMN Kaiming init: std {std}, want {want}");
+}
+
+#[test]
+fn save_build_again_load_gives_the_same_outputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_with(&[]);
+    tch::manual_seed(1);
+    let a = Networks::new(&cfg, Device::Cpu);
+    for (g, vs) in a.groups() {
+        vs.save(dir.path().join(format!("{g}.safetensors"))).unwrap();
+    }
+    tch::manual_seed(2);
+    let b = Networks::new(&cfg, Device::Cpu);
+    let x = Tensor::rand([1, 3, 64, 64], (Kind::Float, Device::Cpu));
+    let before = max_abs_diff(&a.stn.as_ref().unwrap().to_b(&x), &b.stn.as_ref().unwrap().to_b(&x));
+    assert!(before > 1e-4, "differently seeded networks differ");
+    xstereo::checkpoint::load_networks(&b, dir.path()).unwrap();
+    let xin = DispNet::prepare_input(&Tensor::cat(&[&x, &x], 1), &Tensor::cat(&[&x, &x], 1));
+    tch::no_grad(|| {
+        assert_eq!(max_abs_diff(&a.stn.as_ref().unwrap().to_b(&x), &b.stn.as_ref().unwrap().to_b(&x)), 0.0);
+        assert_eq!(max_abs_diff(&a.d_b.as_ref().unwrap().forward(&x), &b.d_b.as_ref().unwrap().forward(&x)), 0.0);
+        assert_eq!(max_abs_diff(&a.smn.forward(&xin).scales[0], &b.smn.forward(&xin).scales[0]), 0.0);
+    });
+}

@@ -1,0 +1,221 @@
+//! The warper and the losses: analytic cases, gradients against finite differences, and the
+//! disparity convention pinned on real stereo data with real ground truth.
+
+mod common;
+use tch::{Device, Kind, Tensor};
+use xstereo::io::{read_image, read_pfm};
+use xstereo::losses::{appearance, aux_loss, l1, lr_consistency, lsgan_d, lsgan_g, masked_mean, smn_loss, smoothness, ssim, SmnWeights};
+use xstereo::models::Disparities;
+use xstereo::warp::{rebuild_left, warp};
+
+const CPU: (Kind, Device) = (Kind::Float, Device::Cpu);
+
+fn vals(t: &Tensor) -> Vec<f32> {
+    Vec::try_from(t.contiguous().view([-1])).unwrap()
+}
+
+#[test]
+fn zero_disparity_is_the_identity() {
+    let img = Tensor::rand([2, 3, 8, 13], CPU);
+    let (out, mask) = warp(&img, &Tensor::zeros([2, 1, 8, 13], CPU), -1.0);
+    assert!(common::max_abs_diff(&out, &img) < 1e-6);
+    assert_eq!(mask.sum(Kind::Float).double_value(&[]), (2 * 8 * 13) as f64);
+}
+
+#[test]
+fn integer_disparity_is_an_exact_shift_with_the_border_masked() {
+    let img = Tensor::rand([1, 2, 5, 10], CPU);
+    let d = 3i64;
+    let disp = Tensor::full([1, 1, 5, 10], d as f64, CPU);
+    // Rebuilt left samples the right at x - d: out[x] = img[x - d] for x >= d, masked for x < d.
+    let (out, mask) = rebuild_left(&img, &disp);
+    let w = 10;
+    assert!(common::max_abs_diff(&out.narrow(3, d, w - d), &img.narrow(3, 0, w - d)) < 1e-6);
+    assert_eq!(mask.narrow(3, 0, d).sum(Kind::Float).double_value(&[]), 0.0, "samples left of the image are masked");
+    assert_eq!(mask.narrow(3, d, w - d).min().double_value(&[]), 1.0);
+    assert!(out.narrow(3, 0, d).abs().max().double_value(&[]) < 1e-5, "zeros outside");
+    // The other sign samples at x + d and masks the right border.
+    let (out, mask) = warp(&img, &disp, 1.0);
+    assert!(common::max_abs_diff(&out.narrow(3, 0, w - d), &img.narrow(3, d, w - d)) < 1e-6);
+    assert_eq!(mask.narrow(3, w - d, d).sum(Kind::Float).double_value(&[]), 0.0);
+}
+
+#[test]
+fn half_pixel_disparity_interpolates_linearly() {
+    let row = Tensor::from_slice(&[0f32, 10.0, 20.0, 30.0]).view([1, 1, 1, 4]);
+    let (out, _) = warp(&row, &Tensor::full([1, 1, 1, 4], 0.5, CPU), 1.0);
+    let v = vals(&out);
+    for (got, want) in v[..3].iter().zip([5.0, 15.0, 25.0]) {
+        assert!((got - want).abs() < 1e-4, "{v:?}");
+    }
+}
+
+#[test]
+fn gradient_wrt_disparity_matches_central_differences() {
+    tch::manual_seed(3);
+    let img = Tensor::rand([1, 2, 6, 12], (Kind::Double, Device::Cpu));
+    let d0 = Tensor::rand([1, 1, 6, 12], (Kind::Double, Device::Cpu)) * 3.0 + 0.3;
+    let weights = Tensor::rand([1, 2, 6, 12], (Kind::Double, Device::Cpu));
+    let f = |d: &Tensor| (warp(&img, d, -1.0).0 * &weights).sum(Kind::Double);
+    let d = d0.copy().set_requires_grad(true);
+    f(&d).backward();
+    let g = d.grad();
+    let eps = 1e-4;
+    let mut checked = 0;
+    for idx in [5i64, 17, 30, 44, 59, 66] {
+        let (y, x) = (idx / 12, idx % 12);
+        let v = d0.double_value(&[0, 0, y, x]);
+        // Stay away from the kinks of bilinear interpolation (integer sample positions).
+        let pos = x as f64 - v;
+        if (pos - pos.round()).abs() < 1e-2 || pos < 0.0 {
+            continue;
+        }
+        let mut plus = d0.copy();
+        let _ = plus.get(0).get(0).get(y).get(x).fill_(v + eps);
+        let mut minus = d0.copy();
+        let _ = minus.get(0).get(0).get(y).get(x).fill_(v - eps);
+        let fd = (f(&plus).double_value(&[]) - f(&minus).double_value(&[])) / (2.0 * eps);
+        let an = g.double_value(&[0, 0, y, x]);
+        assert!((fd - an).abs() < 1e-6 * (1.0 + fd.abs()), "pixel ({y},{x}): finite difference {fd}, autograd {an}");
+        checked += 1;
+    }
+    assert!(checked >= 3);
+    // And gradients reach the image.
+    let img2 = img.copy().set_requires_grad(true);
+    (warp(&img2, &d0, -1.0).0 * &weights).sum(Kind::Double).backward();
+    assert!(img2.grad().abs().sum(Kind::Double).double_value(&[]) > 0.0);
+}
+
+#[test]
+fn ssim_of_an_image_with_itself_is_one_and_appearance_zero() {
+    let x = Tensor::rand([2, 3, 16, 16], CPU);
+    let s = ssim(&x, &x, 5);
+    assert_eq!(s.size(), vec![2, 3, 16, 16], "the SSIM map keeps the image size");
+    assert!((s.min().double_value(&[]) - 1.0).abs() < 1e-4);
+    let mask = Tensor::ones([2, 1, 16, 16], CPU);
+    assert!(appearance(&x, &x, &mask, 0.9, 5).double_value(&[]).abs() < 1e-5);
+    let y = Tensor::rand([2, 3, 16, 16], CPU);
+    assert!(appearance(&x, &y, &mask, 0.9, 5).double_value(&[]) > 0.1);
+    // A constant offset: SSIM < 1 through the luminance term, L1 = the offset.
+    let z = (&x * 0.5) + 0.25;
+    let ap_l1 = appearance(&(&z + 0.1), &z, &mask, 0.0, 5).double_value(&[]);
+    assert!((ap_l1 - 0.1).abs() < 1e-5, "alpha = 0 is plain L1: {ap_l1}");
+}
+
+#[test]
+fn masked_pixels_do_not_count() {
+    let a = Tensor::zeros([1, 1, 2, 2], CPU);
+    let b = Tensor::from_slice(&[1f32, 100.0, 1.0, 100.0]).view([1, 1, 2, 2]);
+    let mask = Tensor::from_slice(&[1f32, 0.0, 1.0, 0.0]).view([1, 1, 2, 2]);
+    assert!((masked_mean(&(&a - &b).abs(), &mask).double_value(&[]) - 1.0).abs() < 1e-6);
+}
+
+#[test]
+fn smoothness_of_a_constant_disparity_is_zero() {
+    let img = Tensor::rand([1, 3, 8, 8], CPU);
+    let d = Tensor::full([1, 1, 8, 8], 0.1, CPU);
+    assert_eq!(smoothness(&d, &img).double_value(&[]), 0.0);
+    // A step in disparity costs exp(-|dI|): on a flat image, the step size times edges over pixels.
+    let flat = Tensor::zeros([1, 1, 4, 5], CPU);
+    let step = Tensor::cat(&[Tensor::zeros([1, 1, 4, 2], CPU), Tensor::ones([1, 1, 4, 3], CPU)], 3);
+    let v = smoothness(&step, &flat).double_value(&[]);
+    assert!((v - 4.0 / 16.0).abs() < 1e-6, "one unit step per row over 4x4 horizontal differences: {v}");
+}
+
+#[test]
+fn left_right_consistency_of_a_consistent_pair_is_zero() {
+    let d = Tensor::full([1, 1, 4, 32], 2.0 / 32.0, CPU);
+    let (l, r) = lr_consistency(&d, &d);
+    // Interior pixels match exactly; the border pixels sample zeros outside. Constant disparity of 2 px:
+    // 2 columns of each row fall outside for each term.
+    let expect = (2.0 / 32.0) * 2.0 / 32.0;
+    assert!((l.double_value(&[]) - expect).abs() < 1e-6, "{}", l.double_value(&[]));
+    assert!((r.double_value(&[]) - expect).abs() < 1e-6);
+    let d2 = Tensor::full([1, 1, 4, 32], 4.0 / 32.0, CPU);
+    assert!(lr_consistency(&d, &d2).0.double_value(&[]) > expect);
+}
+
+#[test]
+fn lsgan_values_on_known_inputs() {
+    let real = Tensor::from_slice(&[1f32, 0.0]);
+    let fake = Tensor::from_slice(&[0f32, 1.0]);
+    // 0.5 [ mean((1-1)^2, (0-1)^2) + mean(0^2, 1^2) ] = 0.5 [0.5 + 0.5] = 0.5
+    assert!((lsgan_d(&real, &fake).double_value(&[]) - 0.5).abs() < 1e-7);
+    // mean((0-1)^2, (1-1)^2) = 0.5
+    assert!((lsgan_g(&fake).double_value(&[]) - 0.5).abs() < 1e-7);
+    assert_eq!(lsgan_d(&Tensor::ones([3], CPU), &Tensor::zeros([3], CPU)).double_value(&[]), 0.0);
+    assert!((l1(&real, &fake).double_value(&[]) - 1.0).abs() < 1e-7);
+}
+
+/// A smooth texture and its right view for a constant disparity of `d` pixels: right(x) = left(x + d).
+fn shifted_pair(w: i64, h: i64, d: f64) -> (Tensor, Tensor) {
+    let xs = Tensor::arange(w, CPU).view([1, 1, 1, w]).expand([1, 3, h, w], false);
+    let ys = Tensor::arange(h, CPU).view([1, 1, h, 1]).expand([1, 3, h, w], false);
+    let c = Tensor::from_slice(&[0.7f32, 1.3, 2.1]).view([1, 3, 1, 1]);
+    let tex = |x: &Tensor| ((x * 0.45 * &c).sin() * (&ys * 0.3).cos() * 0.4 + 0.5);
+    (tex(&xs), tex(&(xs.to_kind(Kind::Float) - d)))
+}
+
+#[test]
+fn smn_loss_is_lowest_at_the_true_disparity_and_masks_out_of_view() {
+    let (w, h) = (64, 32);
+    let d_px = 3.0;
+    // right(x) = left(x - d) so the left pixel x matches the right pixel x - d.
+    let (right, left) = {
+        let (a, b) = shifted_pair(w, h, d_px);
+        (a, b)
+    };
+    let wt = SmnWeights { alpha_ap: 1.0, alpha_ds: 0.2, alpha_lr: 0.1, ssim_alpha: 0.9, window: 5, scales: 1 };
+    let loss_at = |dp: f64| {
+        let frac = dp / (w as f64 / 2.0);
+        let scales = vec![Tensor::full([1, 2, h / 2, w / 2], frac * (w as f64 / 2.0) / (w as f64 / 2.0), CPU)];
+        let disp = Disparities { scales };
+        // Scale 0 of the SMN is at half resolution; disparity there is d/2 pixels = the same fraction.
+        smn_loss(&disp, &left, &right, &wt).ap.double_value(&[])
+    };
+    let at_true = loss_at(d_px / 2.0);
+    for other in [0.0, 0.5, 2.5, 3.0] {
+        assert!(at_true < loss_at(other), "loss at true {at_true} not below loss at {other}: {}", loss_at(other));
+    }
+}
+
+#[test]
+fn aux_loss_is_zero_for_a_perfect_translation_and_disparity() {
+    let (w, h) = (32, 8);
+    let (right, left) = shifted_pair(w, h, 2.0);
+    let d = Tensor::full([1, 1, h, w], 2.0, CPU);
+    // The "translations" equal what the warps rebuild: the loss is zero on in-view pixels.
+    let fake_nir_left = rebuild_left(&right, &d).0;
+    let fake_vis_right = warp(&left, &d, 1.0).0;
+    let v = aux_loss(&fake_nir_left, &right, &fake_vis_right, &left, &d, &d, 20.0).double_value(&[]);
+    assert!(v.abs() < 1e-6, "{v}");
+    let noise = Tensor::rand([1, 3, h, w], CPU);
+    let v2 = aux_loss(&noise, &right, &noise, &left, &d, &d, 20.0).double_value(&[]);
+    assert!(v2 > 1.0, "{v2}");
+}
+
+#[test]
+fn convention_on_real_ground_truth_warping_right_by_disp_rebuilds_left() {
+    let Some(root) = common::shared_data("stereo_gt") else { return };
+    let mut scenes: Vec<_> = std::fs::read_dir(&root).unwrap().map(|e| e.unwrap().path()).collect();
+    scenes.sort();
+    let mut n = 0;
+    for s in scenes {
+        let (l, r, g) = (read_image(&s.join("left.png")).unwrap(), read_image(&s.join("right.png")).unwrap(), read_pfm(&s.join("disp.pfm")).unwrap());
+        let lt = l.to_rgb().to_tensor();
+        let rt = r.to_rgb().to_tensor();
+        let gt = Tensor::from_slice(&g.data).view([1, 1, g.h as i64, g.w as i64]);
+        let valid = gt.isfinite();
+        let d = gt.where_self(&valid, &Tensor::zeros_like(&gt));
+        let err = |sign: f64| {
+            let (rec, mask) = warp(&rt, &d, sign);
+            let m = mask * valid.to_kind(Kind::Float);
+            masked_mean(&(rec - &lt).abs(), &m).double_value(&[])
+        };
+        let (right_sign, flipped) = (err(-1.0), err(1.0));
+        eprintln!("{}: error {right_sign:.4} with x - d, {flipped:.4} with x + d", s.display());
+        assert!(right_sign < 0.6 * flipped, "{}: warping right.png at x - d ({right_sign}) is not clearly better than x + d ({flipped})", s.display());
+        n += 1;
+    }
+    assert!(n > 0);
+}
