@@ -198,14 +198,18 @@ pub fn read_image(path: &Path) -> Result<Image> {
     }
 }
 
-/// Writes a 1- or 3-channel image in [0, 1] as an 8-bit PNG (atomically: temporary name, then rename).
+/// Writes a 1- or 3-channel image in [0, 1] as an 8-bit grey or colour PNG (atomically).
 pub fn write_png(path: &Path, img: &Image) -> Result<()> {
     let n = img.w * img.h;
     let q = |v: f32| (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
+    if img.c == 1 {
+        let grey: Vec<u8> = img.data[..n].iter().map(|v| q(*v)).collect();
+        return write_8bit(path, img.w, img.h, &grey, image::ExtendedColorType::L8);
+    }
     let mut rgb = vec![0u8; n * 3];
     for i in 0..n {
         for c in 0..3 {
-            rgb[i * 3 + c] = q(img.data[(if img.c == 1 { 0 } else { c }) * n + i]);
+            rgb[i * 3 + c] = q(img.data[c * n + i]);
         }
     }
     write_rgb8(path, img.w, img.h, &rgb)
@@ -213,17 +217,14 @@ pub fn write_png(path: &Path, img: &Image) -> Result<()> {
 
 /// Writes interleaved 8-bit RGB as PNG, atomically.
 pub fn write_rgb8(path: &Path, w: usize, h: usize, rgb: &[u8]) -> Result<()> {
+    write_8bit(path, w, h, rgb, image::ExtendedColorType::Rgb8)
+}
+
+fn write_8bit(path: &Path, w: usize, h: usize, data: &[u8], color: image::ExtendedColorType) -> Result<()> {
     ensure_parent(path)?;
     let tmp = tmp_name(path);
-    image::save_buffer_with_format(
-        &tmp,
-        rgb,
-        w as u32,
-        h as u32,
-        image::ExtendedColorType::Rgb8,
-        image::ImageFormat::Png,
-    )
-    .with_context(|| format!("cannot write PNG {}", path.display()))?;
+    image::save_buffer_with_format(&tmp, data, w as u32, h as u32, color, image::ImageFormat::Png)
+        .with_context(|| format!("cannot write PNG {}", path.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("cannot write PNG {}", path.display()))?;
     Ok(())
 }

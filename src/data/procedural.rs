@@ -161,8 +161,17 @@ impl Surface {
     }
 }
 
-/// One scene: left VIS (3 channels), right NIR (1 channel), dense ground truth of the left view.
-pub fn scene(seed: u64, index: u64, w: usize, h: usize) -> RawPair {
+/// Both spectra of both views of one scene, and the dense ground truth of the left view.
+pub struct SceneViews {
+    pub left_vis: Image,
+    pub left_nir: Image,
+    pub right_vis: Image,
+    pub right_nir: Image,
+    pub disp: Pfm,
+}
+
+/// Renders scene `index` of `seed` at `w` x `h` in both spectra.
+pub fn scene_views(seed: u64, index: u64, w: usize, h: usize) -> SceneViews {
     let mut rng = Rng::derive(seed, &[index, 0x5CE7E]);
     let nir = NirModel::default();
     let scale = w as f64 / 256.0;
@@ -184,54 +193,61 @@ pub fn scene(seed: u64, index: u64, w: usize, h: usize) -> RawPair {
             disp: rng.range_f(bg_near + 1.0, d_max.max(bg_near + 2.0)),
         })
         .collect();
-    // Nearest last is drawn on top: iterate from the nearest when looking for the visible surface.
+    // Search from the nearest surface: the first one that covers a pixel is the visible one.
     objects.sort_by(|a, b| b.disp.partial_cmp(&a.disp).unwrap());
     let nir_gain = rng.range_f(0.8, 1.1);
     let nir_offset = rng.range_f(-0.03, 0.05);
     let noise_seed = rng.next_u64();
 
-    let mut left = Image::new(3, h, w);
-    let mut right = Image::new(1, h, w);
-    let mut disp = vec![0f32; w * h];
+    let mut v = SceneViews {
+        left_vis: Image::new(3, h, w),
+        left_nir: Image::new(1, h, w),
+        right_vis: Image::new(3, h, w),
+        right_nir: Image::new(1, h, w),
+        disp: Pfm::grey(w, h, vec![0f32; w * h]),
+    };
     for y in 0..h {
         let yf = y as f64;
         for x in 0..w {
             let xf = x as f64;
+            let noise = |k: u64| (hash(x as i64, y as i64, noise_seed.wrapping_add(k)) - 0.5) * 0.02;
             // Left view: surface point (x, y), disparity of the front-most covering surface.
             let (surf, d) = match objects.iter().find(|o| o.covers(xf, yf)) {
                 Some(o) => (&o.surface, o.disp),
                 None => (&bg, bg_disp(yf)),
             };
-            let (vis, _) = surf.shade(xf, yf, &nir);
+            let (vis, n) = surf.shade(xf, yf, &nir);
             for c in 0..3 {
-                let noise =
-                    (hash(x as i64, y as i64, noise_seed.wrapping_add(c as u64)) - 0.5) * 0.02;
-                left.set(c, y, x, (vis[c] + noise).clamp(0.0, 1.0) as f32);
+                v.left_vis.set(c, y, x, (vis[c] + noise(c as u64)).clamp(0.0, 1.0) as f32);
             }
-            disp[y * w + x] = d as f32;
+            v.left_nir.set(0, y, x, (n * nir_gain + nir_offset + noise(3)).clamp(0.0, 1.0) as f32);
+            v.disp.data[y * w + x] = d as f32;
             // Right view: pixel x_r sees the surface point x_r + d of the front-most surface there.
             let (surf, xs) = match objects.iter().find(|o| o.covers(xf + o.disp, yf)) {
                 Some(o) => (&o.surface, xf + o.disp),
                 None => (&bg, xf + bg_disp(yf)),
             };
-            let (_, n) = surf.shade(xs, yf, &nir);
-            let noise = (hash(x as i64, y as i64, noise_seed ^ 0xF00D) - 0.5) * 0.02;
-            right.set(
-                0,
-                y,
-                x,
-                (n * nir_gain + nir_offset + noise).clamp(0.0, 1.0) as f32,
-            );
+            let (vis, n) = surf.shade(xs, yf, &nir);
+            for c in 0..3 {
+                v.right_vis.set(c, y, x, (vis[c] + noise(4 + c as u64)).clamp(0.0, 1.0) as f32);
+            }
+            v.right_nir.set(0, y, x, (n * nir_gain + nir_offset + noise(7)).clamp(0.0, 1.0) as f32);
         }
     }
+    v
+}
+
+/// One scene as a cross-spectral pair: left VIS (3 channels), right NIR (1 channel), ground truth.
+pub fn scene(seed: u64, index: u64, w: usize, h: usize) -> RawPair {
+    let v = scene_views(seed, index, w, h);
     let name = format!("proc_{seed}_{index:05}");
     RawPair {
         name: name.clone(),
         left_path: PathBuf::from(format!("<procedural {name} left>")),
         right_path: PathBuf::from(format!("<procedural {name} right>")),
-        left,
-        right,
-        disp: Some(Pfm::grey(w, h, disp)),
+        left: v.left_vis,
+        right: v.right_nir,
+        disp: Some(v.disp),
     }
 }
 

@@ -1,0 +1,250 @@
+//! The data layer: the PittsStereo reader on a tree written here in the documented format, the
+//! folder and list layouts (on the shared real data where present), the NIR rendering, procedural
+//! ground truth, reproducible loader order, and errors that name the file and line.
+
+mod common;
+use std::path::Path;
+use std::sync::atomic::AtomicUsize;
+use std::sync::Arc;
+use tch::{Kind, Tensor};
+use xstereo::data::folder::{FolderSource, ListSource};
+use xstereo::data::loader::{batch_indices, load_batch, Loader};
+use xstereo::data::nir::NirModel;
+use xstereo::data::pitts::{read_keypoints, PittsSource};
+use xstereo::data::procedural::{scene, scene_views, ProceduralSource};
+use xstereo::data::{PairSource, Prepare};
+use xstereo::io::{read_image, read_pfm, write_png, write_png16_grey, Image};
+use xstereo::warp::warp;
+
+fn solid(c: usize, w: usize, h: usize, v: f32) -> Image {
+    Image { c, h, w, data: vec![v; c * w * h] }
+}
+
+/// Writes a small PittsStereo tree: two collections, one of them a test collection with keypoints.
+pub fn write_pitts_tree(root: &Path) {
+    std::fs::create_dir_all(root.join("lists")).unwrap();
+    for (col, keys) in [("20170221_1357", vec!["0001", "0002"]), ("20170222_0951", vec!["0100"])] {
+        let lines: Vec<String> = keys.iter().map(|k| format!("{col} {k} 1000 2000 1.5 1.7")).collect();
+        std::fs::write(root.join("lists").join(format!("{col}.txt")), lines.join("\n") + "\n").unwrap();
+        for k in keys {
+            let d = root.join("data").join(col);
+            write_png(&d.join("RGBResize").join(format!("{k}_RGBResize.png")), &solid(3, 58, 43, 0.5)).unwrap();
+            write_png(&d.join("NIRResize").join(format!("{k}_NIRResize.png")), &solid(1, 58, 43, 0.3)).unwrap();
+            if col == "20170222_0951" {
+                std::fs::create_dir_all(d.join("Keypoint")).unwrap();
+                std::fs::write(d.join("Keypoint").join(format!("{k}_Keypoint.txt")), "0.5 0.5 0.05 0\n0.1 0.9 0.02 4\n").unwrap();
+            }
+        }
+    }
+}
+
+#[test]
+fn pittsstereo_reader_on_a_tree_in_the_documented_format() {
+    let dir = tempfile::tempdir().unwrap();
+    write_pitts_tree(dir.path());
+    let train = PittsSource::open(dir.path(), None, false).unwrap();
+    assert_eq!(train.len(), 2, "the non-test collection trains");
+    assert_eq!(train.name(0), "20170221_1357/0001");
+    let p = train.load(1).unwrap();
+    assert_eq!((p.left.c, p.right.c, p.left.w, p.left.h), (3, 1, 58, 43), "VIS colour, NIR grey");
+    let test = PittsSource::open(dir.path(), None, true).unwrap();
+    assert_eq!(test.len(), 1);
+    let kps = read_keypoints(&test.entries[0].keypoints).unwrap();
+    assert_eq!(kps.len(), 2);
+    assert_eq!((kps[1].class, kps[1].d), (4, 0.02));
+    // Pixel index = round(x * w) - 1 (clamped): 0.5 * 58 = 29 -> 28; 0.5 * 43 = 21.5 -> 22 -> 21.
+    assert_eq!(kps[0].pixel(58, 43), (28, 21));
+    assert_eq!(kps[1].pixel(58, 43), (5, 38));
+    // Named collections.
+    let one = PittsSource::open(dir.path(), Some(&["20170222_0951".to_string()]), false).unwrap();
+    assert_eq!(one.len(), 1);
+}
+
+#[test]
+fn malformed_keypoint_and_list_lines_name_the_file_and_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let k = dir.path().join("k.txt");
+    std::fs::write(&k, "0.5 0.5 0.05 0\n0.5 oops 0.1 2\n").unwrap();
+    let e = format!("{:#}", read_keypoints(&k).unwrap_err());
+    assert!(e.contains("k.txt:2"), "{e}");
+    std::fs::write(&k, "0.5 0.5 0.05 9\n").unwrap();
+    let e = format!("{:#}", read_keypoints(&k).unwrap_err());
+    assert!(e.contains("k.txt:1") && e.contains("class"), "{e}");
+    let list = dir.path().join("pairs.txt");
+    write_png(&dir.path().join("l.png"), &solid(3, 8, 8, 0.2)).unwrap();
+    std::fs::write(&list, "# comment\nl.png l.png\nl.png\n").unwrap();
+    let e = format!("{:#}", ListSource::open(&list).err().unwrap());
+    assert!(e.contains("pairs.txt:3"), "{e}");
+    std::fs::write(&list, "l.png missing.png\n").unwrap();
+    let e = format!("{:#}", ListSource::open(&list).err().unwrap());
+    assert!(e.contains("pairs.txt:1") && e.contains("missing.png"), "{e}");
+}
+
+#[test]
+fn bad_images_give_errors_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join("s1");
+    std::fs::create_dir_all(&s).unwrap();
+    write_png(&s.join("left.png"), &solid(3, 16, 8, 0.2)).unwrap();
+    write_png(&s.join("right.png"), &solid(1, 12, 8, 0.2)).unwrap();
+    let src = FolderSource::open(dir.path()).unwrap();
+    let e = format!("{:#}", src.load(0).unwrap_err());
+    assert!(e.contains("size mismatch") && e.contains("right.png") && e.contains("12x8"), "{e}");
+    std::fs::write(s.join("right.png"), b"not a png at all").unwrap();
+    let e = format!("{:#}", src.load(0).unwrap_err());
+    assert!(e.contains("right.png") && e.contains("decode"), "{e}");
+    std::fs::remove_file(s.join("right.png")).unwrap();
+    let e = format!("{:#}", FolderSource::open(dir.path()).err().unwrap());
+    assert!(e.contains("no right.png"), "{e}");
+    let e = format!("{:#}", read_image(&dir.path().join("nope.png")).unwrap_err());
+    assert!(e.contains("nope.png") && e.contains("does not exist"), "{e}");
+}
+
+#[test]
+fn skip_bad_skips_unreadable_samples_and_counts_them() {
+    let dir = tempfile::tempdir().unwrap();
+    for (i, good) in [true, false, true].iter().enumerate() {
+        let s = dir.path().join(format!("s{i}"));
+        write_png(&s.join("left.png"), &solid(3, 64, 64, 0.2)).unwrap();
+        if *good {
+            write_png(&s.join("right.png"), &solid(1, 64, 64, 0.2)).unwrap();
+        } else {
+            std::fs::write(s.join("right.png"), b"broken").unwrap();
+        }
+    }
+    let src = FolderSource::open(dir.path()).unwrap();
+    let prep = Prepare { size: (64, 64), crop: None };
+    let skipped = AtomicUsize::new(0);
+    let err = (0..6).find_map(|b| load_batch(&src, &prep, 3, 1, b, false, &skipped).err()).expect("a batch holds the bad sample");
+    assert!(format!("{err:#}").contains("s1"), "{err:#}");
+    let b = load_batch(&src, &prep, 3, 1, 0, true, &skipped).unwrap();
+    assert_eq!(b.n, 3);
+    assert_eq!(skipped.load(std::sync::atomic::Ordering::Relaxed), 1);
+}
+
+#[test]
+fn folder_layout_on_the_shared_data_with_16_bit_and_grey_images() {
+    let Some(root) = common::shared_data("cross_spectral") else { return };
+    let src = FolderSource::open(&root).unwrap();
+    assert!(src.len() >= 3);
+    for i in 0..src.len() {
+        let p = src.load(i).unwrap();
+        assert_eq!(p.left.c, 3, "{}", p.name);
+        assert_eq!(p.right.c, 1, "{}: NIR is grey", p.name);
+        let prep = Prepare { size: (128, 64), crop: Some((64, 64)) };
+        let (l, r) = prep.apply(&p, &mut xstereo::rng::Rng::new(1));
+        assert_eq!((l.c, l.w, l.h, r.c, r.w, r.h), (3, 64, 64, 3, 64, 64));
+    }
+    // 16-bit PNGs read to the same [0, 1] scale.
+    let dir = tempfile::tempdir().unwrap();
+    let g = Image { c: 1, h: 2, w: 2, data: vec![0.0, 0.25, 0.5, 1.0] };
+    write_png16_grey(&dir.path().join("g16.png"), &g).unwrap();
+    let back = read_image(&dir.path().join("g16.png")).unwrap();
+    for (a, b) in back.data.iter().zip(&g.data) {
+        assert!((a - b).abs() < 1e-4);
+    }
+}
+
+#[test]
+fn nir_model_matches_the_shared_json_and_known_pixels() {
+    let m = NirModel::default();
+    // Black: the constant term. White: the sum of all coefficients, clamped to [0, 1].
+    assert!((m.apply(0.0, 0.0, 0.0) - 0.23776584156307698).abs() < 1e-12);
+    let sum: f64 = m.coefficients.iter().sum();
+    assert_eq!(m.apply(1.0, 1.0, 1.0), sum.clamp(0.0, 1.0));
+    // Pure green (0, 1, 0): 1 + g + g^2 + g^3 terms.
+    let c = &m.coefficients;
+    assert!((m.apply(0.0, 1.0, 0.0) - (c[0] + c[2] + c[5] + c[11]).clamp(0.0, 1.0)).abs() < 1e-12);
+    // Mid grey (0.5, 0.5, 0.5), written out term by term.
+    let h = 0.5f64;
+    let want = c[0] + (c[1] + c[2] + c[3]) * h + (c[4..10].iter().sum::<f64>()) * h * h + (c[10..20].iter().sum::<f64>()) * h * h * h;
+    assert!((m.apply(0.5, 0.5, 0.5) - want.clamp(0.0, 1.0)).abs() < 1e-12);
+    if let Some(p) = common::shared_data("nir_poly3.json") {
+        assert_eq!(NirModel::from_json(&p).unwrap(), m, "the carried coefficients are the shared file's");
+    }
+}
+
+#[test]
+fn simulate_render_keeps_the_ground_truth_exact() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("in");
+    let s = input.join("scene");
+    let mut left = Image::new(3, 4, 6);
+    for (i, v) in left.data.iter_mut().enumerate() {
+        *v = (i % 7) as f32 / 7.0;
+    }
+    write_png(&s.join("left.png"), &left).unwrap();
+    write_png(&s.join("right.png"), &left).unwrap();
+    let gt = xstereo::io::Pfm::grey(6, 4, (0..24).map(|i| if i == 5 { f32::INFINITY } else { i as f32 * 0.25 }).collect());
+    xstereo::io::write_pfm(&s.join("disp.pfm"), &gt).unwrap();
+    let out = dir.path().join("out");
+    let n = xstereo::simulate::render(&input, &out, &NirModel::default(), |_| {}).unwrap();
+    assert_eq!(n, 1);
+    assert_eq!(read_pfm(&out.join("scene/disp.pfm")).unwrap().data.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), gt.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+    let r = read_image(&out.join("scene/right.png")).unwrap();
+    assert_eq!(r.c, 1, "the rendering is a 1-channel NIR image");
+    let src = read_image(&s.join("right.png")).unwrap();
+    let m = NirModel::default();
+    for i in [0usize, 7, 13, 23] {
+        let n = src.h * src.w;
+        let want = m.apply(src.data[i] as f64, src.data[n + i] as f64, src.data[2 * n + i] as f64);
+        assert!((r.data[i] as f64 - want).abs() <= 0.5 / 255.0 + 1e-6, "pixel {i}: {} vs {want}", r.data[i]);
+    }
+    assert_eq!(read_image(&out.join("scene/left.png")).unwrap().data, read_image(&s.join("left.png")).unwrap().data);
+}
+
+#[test]
+fn procedural_ground_truth_passes_the_warp_check() {
+    for i in 0..3 {
+        let v = scene_views(11, i, 128, 96);
+        let again = scene(11, i, 128, 96);
+        assert_eq!(again.left.data, v.left_vis.data, "deterministic from the seed");
+        assert_eq!(again.right.data, v.right_nir.data);
+        assert!(v.disp.data.iter().all(|d| d.is_finite() && *d >= 0.0 && *d <= 0.1 * 128.0 + 1e-3));
+        let d = Tensor::from_slice(&v.disp.data).view([1, 1, 96, 128]);
+        // In each spectrum, warping the right view by the ground truth (at x - d) rebuilds the left
+        // view far better than the flipped sign does.
+        for (left, right, what) in [(&v.left_vis, &v.right_vis, "VIS"), (&v.left_nir, &v.right_nir, "NIR")] {
+            let (l, r) = (left.to_tensor(), right.to_tensor());
+            let err = |sign: f64| {
+                let (rec, m) = warp(&r, &d, sign);
+                xstereo::losses::masked_mean(&(rec - &l).abs(), &m).double_value(&[])
+            };
+            let (e_true, e_flip) = (err(-1.0), err(1.0));
+            assert!(e_true < 0.5 * e_flip, "scene {i} {what}: {e_true} vs flipped {e_flip}");
+            // Apart from occlusions, the rebuilt view matches closely.
+            let (rec, m) = warp(&r, &d, -1.0);
+            let close = (rec - &l).abs().lt(0.08).to_kind(Kind::Float) * &m;
+            let frac = close.sum(Kind::Float).double_value(&[]) / (m.sum(Kind::Float).double_value(&[]) * left.c as f64);
+            assert!(frac > 0.75, "scene {i} {what}: only {frac} of in-view pixels rebuilt within 0.08");
+        }
+        // And the two spectra really differ: NIR is not a grey version of VIS.
+        let grey = v.left_vis.to_grey();
+        let diff: f32 = grey.data.iter().zip(&v.left_nir.data).map(|(a, b)| (a - b).abs()).sum::<f32>() / grey.data.len() as f32;
+        assert!(diff > 0.05, "scene {i}: NIR too close to grey VIS ({diff})");
+    }
+}
+
+#[test]
+fn loader_order_is_reproducible_from_a_seed_and_resumes_mid_stream() {
+    let a: Vec<Vec<usize>> = (0..6).map(|b| batch_indices(10, 3, 42, b)).collect();
+    let b: Vec<Vec<usize>> = (0..6).map(|b| batch_indices(10, 3, 42, b)).collect();
+    assert_eq!(a, b);
+    let c: Vec<Vec<usize>> = (0..6).map(|b| batch_indices(10, 3, 43, b)).collect();
+    assert_ne!(a, c, "another seed, another order");
+    // Within an epoch (3 batches of 3 from 10) no sample repeats.
+    let mut first: Vec<usize> = a[..3].concat();
+    first.sort();
+    first.dedup();
+    assert_eq!(first.len(), 9);
+    // The threaded loader yields the same batches, from any start.
+    let src: Arc<dyn PairSource> = Arc::new(ProceduralSource::new(10, 1, 64, 64));
+    let prep = Prepare { size: (64, 64), crop: None };
+    let mut full = Loader::new(src.clone(), prep, 3, 42, 0, 2, 2, false);
+    let names: Vec<Vec<String>> = (0..5).map(|_| full.next_batch().unwrap().names).collect();
+    let mut resumed = Loader::new(src.clone(), prep, 3, 42, 3, 2, 2, false);
+    assert_eq!(resumed.next_batch().unwrap().names, names[3]);
+    assert_eq!(resumed.next_batch().unwrap().names, names[4]);
+    let expect: Vec<String> = a[0].iter().map(|i| src.name(*i)).collect();
+    assert_eq!(names[0], expect);
+}

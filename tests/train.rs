@@ -1,0 +1,256 @@
+//! Training: each of the four steps changes only the weights it owns, warm-up leaves the SMN alone,
+//! the SMN learns a known disparity, resume reproduces an uninterrupted run, and checkpoints are
+//! atomic and refuse another architecture by tensor name.
+
+mod common;
+use common::{max_abs_diff, tiny_run, tiny_with};
+use std::collections::HashMap;
+use tch::{nn, Device, Kind, Tensor};
+use xstereo::checkpoint;
+use xstereo::models::Networks;
+use xstereo::train::{StepReport, Trainer};
+
+fn snapshot(vs: &nn::VarStore) -> HashMap<String, Tensor> {
+    vs.variables().into_iter().map(|(k, v)| (k, v.detach().copy())).collect()
+}
+
+/// The largest change of any tensor of `vs` since `snap`.
+fn changed(vs: &nn::VarStore, snap: &HashMap<String, Tensor>) -> f64 {
+    vs.variables().iter().map(|(k, v)| max_abs_diff(v, &snap[k])).fold(0.0, f64::max)
+}
+
+struct Snap {
+    stn: HashMap<String, Tensor>,
+    disc: HashMap<String, Tensor>,
+    smn: HashMap<String, Tensor>,
+}
+
+fn snap(n: &Networks) -> Snap {
+    Snap { stn: snapshot(&n.stn_vs), disc: snapshot(&n.disc_vs), smn: snapshot(&n.smn_vs) }
+}
+
+fn deltas(n: &Networks, s: &Snap) -> (f64, f64, f64) {
+    (changed(&n.stn_vs, &s.stn), changed(&n.disc_vs, &s.disc), changed(&n.smn_vs, &s.smn))
+}
+
+fn batch() -> (Tensor, Tensor) {
+    let src = xstereo::data::procedural::ProceduralSource::new(4, 9, 64, 64);
+    let prep = xstereo::data::Prepare { size: (64, 64), crop: None };
+    let hb = xstereo::data::loader::load_batch(&src, &prep, 2, 9, 0, false, &Default::default()).unwrap();
+    hb.to_tensors(Device::Cpu)
+}
+
+#[test]
+fn each_step_changes_only_the_weights_it_owns() {
+    let cfg = tiny_with(&[]);
+    let mut t = Trainer::new(&cfg, Device::Cpu, 1);
+    let (a, b) = batch();
+    let mut rep = StepReport::default();
+    let pass = t.gan_forward(&a, &b).unwrap();
+
+    let s = snap(&t.nets);
+    t.step_discriminators(&pass, &mut rep).unwrap();
+    let (stn, disc, smn) = deltas(&t.nets, &s);
+    assert!(disc > 0.0 && stn == 0.0 && smn == 0.0, "step 1 (D): stn {stn} disc {disc} smn {smn}");
+
+    let s = snap(&t.nets);
+    t.step_translators(&pass, &mut rep).unwrap();
+    let (stn, disc, smn) = deltas(&t.nets, &s);
+    assert!(stn > 0.0 && disc == 0.0 && smn == 0.0, "step 2 (G): stn {stn} disc {disc} smn {smn}");
+    assert!(t.nets.disc_vs.trainable_variables().iter().all(|v| v.requires_grad()), "D is unfrozen again after step 2");
+
+    let s = snap(&t.nets);
+    let smn_pass = t.step_smn(&a, &b, &mut rep).unwrap();
+    let (stn, disc, smn) = deltas(&t.nets, &s);
+    assert!(smn > 0.0 && stn == 0.0 && disc == 0.0, "step 3 (SMN): stn {stn} disc {disc} smn {smn}");
+
+    let s = snap(&t.nets);
+    t.step_aux(&a, &b, &smn_pass, &mut rep).unwrap();
+    let (stn, disc, smn) = deltas(&t.nets, &s);
+    assert!(stn > 0.0 && disc == 0.0 && smn == 0.0, "step 4 (aux): stn {stn} disc {disc} smn {smn}");
+
+    let names: Vec<&str> = rep.losses.iter().map(|l| l.0).collect();
+    for n in ["d", "g", "g_adv", "g_cyc", "g_rec", "smn", "smn_ap", "smn_ds", "smn_lr", "aux"] {
+        assert!(names.contains(&n), "loss {n} reported: {names:?}");
+    }
+}
+
+#[test]
+fn warmup_leaves_the_smn_untouched_and_a_full_step_trains_it() {
+    let cfg = tiny_with(&[]);
+    let mut t = Trainer::new(&cfg, Device::Cpu, 2);
+    let (a, b) = batch();
+    let s = snap(&t.nets);
+    let rep = t.train_step(&a, &b, true).unwrap();
+    let (stn, disc, smn) = deltas(&t.nets, &s);
+    assert!(stn > 0.0 && disc > 0.0);
+    assert_eq!(smn, 0.0, "warm-up must not train the SMN");
+    assert_eq!(rep.step_s[2], 0.0);
+    assert_eq!(t.opt_s.t, 0);
+    let s = snap(&t.nets);
+    t.train_step(&a, &b, false).unwrap();
+    assert!(deltas(&t.nets, &s).2 > 0.0);
+    assert_eq!(t.step, 2);
+}
+
+#[test]
+fn every_ablation_row_trains() {
+    let dir = common::repo().join("configs/ablations");
+    let (a, b) = batch();
+    for row in ["only_smn", "stn_smn", "stnf_smn", "stnf_smn_aux_ori", "stnf_smn_aux"] {
+        let cfg = xstereo::config::Config::load(Some(&common::repo().join("configs/tiny.toml")), &[dir.join(format!("{row}.toml"))], &[]).unwrap();
+        let mut t = Trainer::new(&cfg, Device::Cpu, 3);
+        let s = snap(&t.nets);
+        let rep = t.train_step(&a, &b, false).unwrap();
+        let (stn, disc, smn) = deltas(&t.nets, &s);
+        assert!(smn > 0.0, "{row}: SMN trains");
+        let has_aux = rep.losses.iter().any(|l| l.0 == "aux");
+        assert_eq!(has_aux, cfg.loss.aux, "{row}: the aux step runs iff configured");
+        if row == "only_smn" {
+            assert!(t.nets.stn.is_none() && stn == 0.0 && disc == 0.0);
+        } else {
+            assert!(stn > 0.0 && disc > 0.0, "{row}: STN and D train");
+        }
+    }
+}
+
+/// A same-spectrum pair with a constant disparity `d` px: right(x) = left(x + d).
+fn constant_disparity_pair(n: i64, w: i64, h: i64, d: f64, phase: f64) -> (Tensor, Tensor) {
+    let opts = (Kind::Float, Device::Cpu);
+    let xs = Tensor::arange(w, opts).view([1, 1, 1, w]).expand([n, 3, h, w], false);
+    let ys = Tensor::arange(h, opts).view([1, 1, h, 1]).expand([n, 3, h, w], false);
+    let c = Tensor::from_slice(&[0.31f32, 0.53, 0.77]).view([1, 3, 1, 1]);
+    let tex = |x: &Tensor| ((x * &c + phase).sin() * ((&ys * 0.21 + phase).cos() + (x * 0.11 + &ys * 0.17).sin()) * 0.3);
+    (tex(&xs.shallow_clone()), tex(&(xs + d)))
+}
+
+#[test]
+fn the_smn_alone_learns_a_known_constant_disparity() {
+    // Only SMN (no translator), same-spectrum input: a 64x64 textured pair shifted by 4 px.
+    let cfg = tiny_with(&["model.translator=\"none\"", "model.smn_input=\"ori\"", "loss.aux=false", "loss.supervision=\"cross\"", "model.smn_width=0.125", "train.lr=0.001"]);
+    let mut t = Trainer::new(&cfg, Device::Cpu, 4);
+    let d_true = 4.0;
+    let err = |t: &Trainer| {
+        let (a, b) = constant_disparity_pair(1, 64, 64, d_true, 0.9);
+        let d = xstereo::train::finest_pixels(&t.predict(&a, &b), 64, 64);
+        // Interior columns (the left border has no match in the right view).
+        (d.narrow(3, 8, 48).narrow(2, 4, 56) - d_true).abs().mean(Kind::Float).double_value(&[])
+    };
+    let before = err(&t);
+    for i in 0..150 {
+        let (a, b) = constant_disparity_pair(2, 64, 64, d_true, i as f64 * 0.37);
+        t.train_step(&a, &b, false).unwrap();
+    }
+    let after = err(&t);
+    eprintln!("mean |d - 4 px| before {before:.3}, after {after:.3}");
+    assert!(before > 2.0, "the untrained SMN is far off ({before})");
+    assert!(after < 1.0, "the SMN did not learn the 4 px disparity: mean error {after:.3} px (bound 1.0)");
+}
+
+#[test]
+fn n_steps_equal_half_plus_resume_plus_half() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_with(&["train.iterations=6", "train.warmup_iterations=2", "train.checkpoint_every=100"]);
+    let one = tiny_run(&dir.path().join("one"), cfg.clone());
+    let two = dir.path().join("two").join("run");
+    let opts = |resume: bool, max: Option<u64>| xstereo::run::TrainOptions {
+        cfg: cfg.clone(),
+        run_dir: two.clone(),
+        resume,
+        overwrite: false,
+        device: Device::Cpu,
+        seed: 7,
+        quiet: true,
+        max_steps: max,
+    };
+    let half = xstereo::run::train(opts(false, Some(3))).unwrap();
+    assert!(half.ends_with("step-00000003"), "{}", half.display());
+    let end = xstereo::run::train(opts(true, None)).unwrap();
+    assert!(end.ends_with("step-00000006"));
+    let a = checkpoint::resolve(&one).unwrap();
+    for g in ["stn", "disc", "smn", "optim"] {
+        let ta: HashMap<String, Tensor> = Tensor::read_safetensors(a.join(format!("{g}.safetensors"))).unwrap().into_iter().collect();
+        let tb: HashMap<String, Tensor> = Tensor::read_safetensors(end.join(format!("{g}.safetensors"))).unwrap().into_iter().collect();
+        assert_eq!(ta.len(), tb.len());
+        for (k, v) in &ta {
+            let d = max_abs_diff(v, &tb[k]);
+            assert!(d < 1e-5, "{g}/{k} differs by {d} after resume");
+        }
+    }
+    assert_eq!(checkpoint::read_state(&a).unwrap().rng_state, checkpoint::read_state(&end).unwrap().rng_state);
+    // A finished run resumes to nothing.
+    let again = xstereo::run::train(opts(true, None)).unwrap();
+    assert_eq!(again, end);
+    // Starting over in a folder with checkpoints needs --overwrite.
+    let e = format!("{:#}", xstereo::run::train(opts(false, None)).unwrap_err());
+    assert!(e.contains("--resume") && e.contains("--overwrite"), "{e}");
+    // The run folder has what a person looks at.
+    for f in ["config.toml", "metrics.jsonl", "loss_curves.png", "samples/step-00000002.png"] {
+        assert!(two.join(f).exists(), "{f} missing from the run folder");
+    }
+    let metrics = std::fs::read_to_string(two.join("metrics.jsonl")).unwrap();
+    assert_eq!(metrics.lines().count(), 6, "one line per logged step across both processes");
+    assert!(metrics.lines().last().unwrap().contains("\"aux\""));
+}
+
+#[test]
+fn a_cut_off_checkpoint_write_does_not_replace_the_previous_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = tiny_run(dir.path(), tiny_with(&[]));
+    let good = checkpoint::resolve(&run).unwrap();
+    assert!(good.ends_with("step-00000004"));
+    // A process killed mid-write leaves a temporary folder, and a folder without its state file.
+    let ck = run.join("checkpoints");
+    std::fs::create_dir_all(ck.join(".tmp-step-00000006-999")).unwrap();
+    std::fs::copy(good.join("smn.safetensors"), ck.join(".tmp-step-00000006-999/smn.safetensors")).unwrap();
+    std::fs::create_dir_all(ck.join("step-00000008")).unwrap();
+    std::fs::write(ck.join("step-00000008/smn.safetensors"), b"truncated").unwrap();
+    assert_eq!(checkpoint::resolve(&run).unwrap(), good, "only finished checkpoints count");
+    assert_eq!(checkpoint::list(&run).last().unwrap().0, 4);
+    // Resume continues from the last good one.
+    let cfg = tiny_with(&["train.iterations=5"]);
+    let end = xstereo::run::train(xstereo::run::TrainOptions {
+        cfg,
+        run_dir: run.clone(),
+        resume: true,
+        overwrite: false,
+        device: Device::Cpu,
+        seed: 7,
+        quiet: true,
+        max_steps: None,
+    })
+    .unwrap();
+    assert!(end.ends_with("step-00000005"));
+    // keep_checkpoints = 2 in the tiny preset.
+    let kept: Vec<u64> = checkpoint::list(&run).iter().map(|c| c.0).collect();
+    assert_eq!(kept, vec![4, 5]);
+}
+
+#[test]
+fn a_checkpoint_from_another_architecture_is_refused_with_tensor_names() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = tiny_run(dir.path(), tiny_with(&[]));
+    let ck = checkpoint::resolve(&run).unwrap();
+    let wider = Networks::new(&tiny_with(&["model.smn_width=0.125"]), Device::Cpu);
+    let e = format!("{:#}", checkpoint::load_networks(&wider, &ck).unwrap_err());
+    assert!(e.contains("shape mismatch") && e.contains("smn.conv1.weight"), "{e}");
+    let cyc = Networks::new(&tiny_with(&["model.translator=\"cyclegan\""]), Device::Cpu);
+    let e = format!("{:#}", checkpoint::load_networks(&cyc, &ck).unwrap_err());
+    assert!(e.contains("missing from the file") && e.contains("g_ab.") && e.contains("not in the network") && e.contains("f."), "{e}");
+    // An incomplete folder names the missing file.
+    std::fs::remove_file(ck.join("disc.safetensors")).unwrap();
+    let same = Networks::new(&tiny_with(&[]), Device::Cpu);
+    let e = format!("{:#}", checkpoint::load_networks(&same, &ck).unwrap_err());
+    assert!(e.contains("disc.safetensors") && e.contains("missing"), "{e}");
+}
+
+#[test]
+fn a_non_finite_loss_stops_with_the_step_and_term() {
+    let cfg = tiny_with(&[]);
+    let mut t = Trainer::new(&cfg, Device::Cpu, 5);
+    let (a, b) = batch();
+    let bad = &a * f64::NAN;
+    let e = format!("{:#}", t.train_step(&bad, &b, false).unwrap_err());
+    assert!(e.contains("non-finite loss at step 0") && e.contains("d ="), "{e}");
+    assert!(t.nets.disc_vs.trainable_variables().iter().all(|v| v.requires_grad()));
+}
