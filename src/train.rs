@@ -241,8 +241,14 @@ impl Trainer {
         opt.zero_grad();
         let pooled_a = self.pool_a.query(&pass.out.fake_a.detach(), &mut self.rng);
         let pooled_b = self.pool_b.query(&pass.out.fake_b.detach(), &mut self.rng);
-        let loss_d_a = losses::lsgan_d(&d_a.forward(&pass.a_in), &d_a.forward(&pooled_a));
-        let loss_d_b = losses::lsgan_d(&d_b.forward(&pass.b_in), &d_b.forward(&pooled_b));
+        // Real and fake through each discriminator in one batch (instance norm is per image).
+        let n = pass.a_in.size()[0];
+        let scores = |d: &crate::models::PatchGan, real: &Tensor, fake: &Tensor| {
+            let s = d.forward(&Tensor::cat(&[real, fake], 0));
+            losses::lsgan_d(&s.narrow(0, 0, n), &s.narrow(0, n, fake.size()[0]))
+        };
+        let loss_d_a = scores(d_a, &pass.a_in, &pooled_a);
+        let loss_d_b = scores(d_b, &pass.b_in, &pooled_b);
         let loss = (loss_d_a + loss_d_b) * self.cfg.loss.lambda_d;
         let v = value(&loss);
         check_finite("d", v, self.step)?;
@@ -287,7 +293,7 @@ impl Trainer {
             let stn = self.nets.stn.as_ref().unwrap();
             // With the auxiliary loss on, keep the graph: step 4 trains the STN through these outputs
             // (its weights do not change in step 3). Otherwise no graph is built.
-            let run = || (stn.to_b(a), stn.to_a(b));
+            let run = || stn.translate_both(a, b);
             let (fb, fa) = if aux { run() } else { tch::no_grad(run) };
             (Some(fb), Some(fa))
         } else {

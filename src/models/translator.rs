@@ -155,37 +155,42 @@ impl SpectralTranslator {
         }
     }
 
-    /// The forward pass of the GAN step, sharing F's encodings between translation and reconstruction.
+    /// Both translations at once, (A -> B of `a`, B -> A of `b`). F-cycleGAN encodes both views in one
+    /// batched pass of the shared F (instance norm is per image, so this equals two passes).
+    pub fn translate_both(&self, a: &Tensor, b: &Tensor) -> (Tensor, Tensor) {
+        match &self.kind {
+            Kind::FCycle { f, g_a, g_b } => {
+                let n = a.size()[0];
+                let x = f.forward(&Tensor::cat(&[a, b], 0));
+                (g_b.forward(&x.narrow(0, 0, n)), g_a.forward(&x.narrow(0, n, n)))
+            }
+            Kind::Cycle { .. } => (self.to_b(a), self.to_a(b)),
+        }
+    }
+
+    /// The forward pass of the GAN step. F-cycleGAN shares F's encodings between translation and
+    /// reconstruction and batches the two spectra through F and each decoder.
     pub fn gan_forward(&self, a: &Tensor, b: &Tensor) -> GanOutputs {
         match &self.kind {
             Kind::FCycle { f, g_a, g_b } => {
-                let x_a = f.forward(a);
-                let x_b = f.forward(b);
-                let fake_b = g_b.forward(&x_a);
-                let fake_a = g_a.forward(&x_b);
-                let cyc_a = g_a.forward(&f.forward(&fake_b));
-                let cyc_b = g_b.forward(&f.forward(&fake_a));
-                let rec = Some((g_a.forward(&x_a), g_b.forward(&x_b)));
-                GanOutputs {
-                    fake_a,
-                    fake_b,
-                    cyc_a,
-                    cyc_b,
-                    rec,
-                }
+                let n = a.size()[0];
+                let x = f.forward(&Tensor::cat(&[a, b], 0)); // [X_A; X_B]
+                let (x_a, x_b) = (x.narrow(0, 0, n), x.narrow(0, n, n));
+                let ga = g_a.forward(&Tensor::cat(&[&x_b, &x_a], 0)); // [fake A; rec A]
+                let gb = g_b.forward(&x); // [fake B; rec B]
+                let (fake_a, rec_a) = (ga.narrow(0, 0, n), ga.narrow(0, n, n));
+                let (fake_b, rec_b) = (gb.narrow(0, 0, n), gb.narrow(0, n, n));
+                let y = f.forward(&Tensor::cat(&[&fake_b, &fake_a], 0)); // [X_B fake; X_A fake]
+                let cyc_a = g_a.forward(&y.narrow(0, 0, n));
+                let cyc_b = g_b.forward(&y.narrow(0, n, n));
+                GanOutputs { fake_a, fake_b, cyc_a, cyc_b, rec: Some((rec_a, rec_b)) }
             }
             Kind::Cycle { .. } => {
                 let fake_b = self.to_b(a);
                 let fake_a = self.to_a(b);
                 let cyc_a = self.to_a(&fake_b);
                 let cyc_b = self.to_b(&fake_a);
-                GanOutputs {
-                    fake_a,
-                    fake_b,
-                    cyc_a,
-                    cyc_b,
-                    rec: None,
-                }
+                GanOutputs { fake_a, fake_b, cyc_a, cyc_b, rec: None }
             }
         }
     }

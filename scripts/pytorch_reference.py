@@ -1,0 +1,292 @@
+#!/usr/bin/env python3
+"""PyTorch-eager reference of xstereo's training iteration and inference, for `bench` comparisons.
+
+The same networks (F-cycleGAN with 4+4 residual blocks, 70x70 PatchGAN, DispNetS), the same losses
+and the same four steps, each on its own torch.optim.Adam, at a width multiplier. It prints one JSON
+line with the keys of `xstereo bench`. Run it with the PyTorch that libtorch comes from:
+
+    $(scripts/libtorch.sh)/../../../../bin/python scripts/pytorch_reference.py --width 0.25 --size 128x128 --batch 4
+"""
+import argparse, json, resource, statistics, time
+import torch, torch.nn as nn, torch.nn.functional as Fn
+
+
+def ch(c, w):
+    return max(1, round(c * w))
+
+
+def gauss(m):
+    if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
+        nn.init.normal_(m.weight, 0.0, 0.02)
+        nn.init.zeros_(m.bias)
+
+
+def inorm(x):
+    return Fn.instance_norm(x, eps=1e-5)
+
+
+class Res(nn.Module):
+    def __init__(s, c):
+        super().__init__()
+        s.c1, s.c2 = nn.Conv2d(c, c, 3), nn.Conv2d(c, c, 3)
+
+    def forward(s, x):
+        y = Fn.relu(inorm(s.c1(Fn.pad(x, (1, 1, 1, 1), "reflect"))))
+        return x + inorm(s.c2(Fn.pad(y, (1, 1, 1, 1), "reflect")))
+
+
+class Enc(nn.Module):
+    def __init__(s, w, n):
+        super().__init__()
+        a, b, c = ch(64, w), ch(128, w), ch(256, w)
+        s.c1, s.d1, s.d2 = nn.Conv2d(3, a, 7), nn.Conv2d(a, b, 3, 2, 1), nn.Conv2d(b, c, 3, 2, 1)
+        s.res = nn.Sequential(*[Res(c) for _ in range(n)])
+
+    def forward(s, x):
+        y = Fn.relu(inorm(s.c1(Fn.pad(x, (3, 3, 3, 3), "reflect"))))
+        y = Fn.relu(inorm(s.d1(y)))
+        return s.res(Fn.relu(inorm(s.d2(y))))
+
+
+class Dec(nn.Module):
+    def __init__(s, w, n):
+        super().__init__()
+        a, b, c = ch(64, w), ch(128, w), ch(256, w)
+        s.res = nn.Sequential(*[Res(c) for _ in range(n)])
+        s.u1 = nn.ConvTranspose2d(c, b, 3, 2, 1, output_padding=1)
+        s.u2 = nn.ConvTranspose2d(b, a, 3, 2, 1, output_padding=1)
+        s.out = nn.Conv2d(a, 3, 7)
+
+    def forward(s, x):
+        y = Fn.relu(inorm(s.u1(s.res(x))))
+        y = Fn.relu(inorm(s.u2(y)))
+        return torch.tanh(s.out(Fn.pad(y, (3, 3, 3, 3), "reflect")))
+
+
+class PatchGan(nn.Module):
+    def __init__(s, w):
+        super().__init__()
+        a, b, c, d = ch(64, w), ch(128, w), ch(256, w), ch(512, w)
+        s.l = nn.ModuleList([nn.Conv2d(3, a, 4, 2, 1), nn.Conv2d(a, b, 4, 2, 1), nn.Conv2d(b, c, 4, 2, 1), nn.Conv2d(c, d, 4, 1, 1)])
+        s.out = nn.Conv2d(d, 1, 4, 1, 1)
+
+    def forward(s, x):
+        y = Fn.leaky_relu(s.l[0](x), 0.2)
+        for l in s.l[1:]:
+            y = Fn.leaky_relu(inorm(l(y)), 0.2)
+        return s.out(y)
+
+
+class DispNet(nn.Module):
+    def __init__(s, cin, w, eta=0.008):
+        super().__init__()
+        t = [(64, 7, 2), (128, 5, 2), (256, 5, 2), (256, 3, 1), (512, 3, 2), (512, 3, 1), (512, 3, 2), (512, 3, 1), (1024, 3, 2), (1024, 3, 1)]
+        s.enc = nn.ModuleList()
+        for co, k, st in t:
+            s.enc.append(nn.Conv2d(cin, ch(co, w), k, st, (k - 1) // 2))
+            cin = ch(co, w)
+        s.pr6 = nn.Conv2d(cin, 2, 3, 1, 1)
+        up, skip = [512, 256, 128, 64, 32], [512, 512, 256, 128, 64]
+        s.up, s.ic, s.pr = nn.ModuleList(), nn.ModuleList(), nn.ModuleList()
+        prev = ch(1024, w)
+        for u, sk in zip(up, skip):
+            u = ch(u, w)
+            s.up.append(nn.ConvTranspose2d(prev, u, 4, 2, 1))
+            s.ic.append(nn.Conv2d(u + 2 + ch(sk, w), u, 3, 1, 1))
+            s.pr.append(nn.Conv2d(u, 2, 3, 1, 1))
+            prev = u
+        for m in s.modules():
+            if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
+                nn.init.kaiming_normal_(m.weight)
+                nn.init.zeros_(m.bias)
+        s.eta = eta
+
+    def forward(s, x):
+        f = []
+        y = x
+        for c in s.enc:
+            y = Fn.leaky_relu(c(y), 0.1)
+            f.append(y)
+        skips = [f[7], f[5], f[3], f[1], f[0]]
+        raw = s.pr6(y)
+        outs = []
+        for i in range(5):
+            u = Fn.leaky_relu(s.up[i](y), 0.1)
+            r = Fn.interpolate(raw, size=u.shape[2:], mode="bilinear", align_corners=False)
+            y = Fn.leaky_relu(s.ic[i](torch.cat([u, r, skips[i]], 1)), 0.1)
+            raw = s.pr[i](y)
+            outs.append(raw)
+        return [torch.clamp(r * s.eta, 0, 1) for r in reversed(outs[1:])]
+
+
+def warp(img, d, sign):
+    n, _, h, w = img.shape
+    xs = torch.arange(w, dtype=img.dtype).view(1, 1, 1, w)
+    ys = torch.arange(h, dtype=img.dtype).view(1, 1, h, 1)
+    xsrc = xs + d * sign
+    gx = xsrc * (2.0 / max(w - 1, 1)) - 1
+    gy = (ys * (2.0 / max(h - 1, 1)) - 1).expand(n, 1, h, w)
+    grid = torch.cat([gx, gy], 1).permute(0, 2, 3, 1)
+    out = Fn.grid_sample(img, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    return out, ((xsrc >= 0) & (xsrc <= w - 1)).to(img.dtype)
+
+
+def masked_mean(x, m):
+    return (x * m).sum() / (m.sum() * x.shape[1]).clamp_min(1)
+
+
+def ssim(x, y):
+    pool = lambda t: Fn.avg_pool2d(Fn.pad(t, (2, 2, 2, 2), "reflect"), 5, 1)
+    mx, my = pool(x), pool(y)
+    sx, sy, sxy = pool(x * x) - mx**2, pool(y * y) - my**2, pool(x * y) - mx * my
+    c1, c2 = 0.01**2, 0.03**2
+    return ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx**2 + my**2 + c1) * (sx + sy + c2))
+
+
+def appearance(i, r, m):
+    d = torch.clamp((1 - ssim(i, r)) * 0.5, 0, 1)
+    return masked_mean(0.9 * d + 0.1 * (i - r).abs(), m)
+
+
+def smooth(d, i):
+    dx = lambda t: t[:, :, :, :-1] - t[:, :, :, 1:]
+    dy = lambda t: t[:, :, :-1, :] - t[:, :, 1:, :]
+    return (dx(d).abs() * torch.exp(-dx(i).abs().mean(1, keepdim=True))).mean() + (dy(d).abs() * torch.exp(-dy(i).abs().mean(1, keepdim=True))).mean()
+
+
+def smn_loss(disp, sl, sr):
+    ap = ds = lr = 0
+    for s, d in enumerate(disp):
+        dl, dr = d[:, 0:1], d[:, 1:2]
+        h, w = dl.shape[2:]
+        il, ir = Fn.adaptive_avg_pool2d(sl, (h, w)), Fn.adaptive_avg_pool2d(sr, (h, w))
+        rl, ml = warp(ir, dl * w, -1)
+        rr, mr = warp(il, dr * w, 1)
+        ap = ap + appearance(il, rl, ml) + appearance(ir, rr, mr)
+        ds = ds + (smooth(dl, il) + smooth(dr, ir)) / 2**s
+        lr = lr + (dl - warp(dr, dl * w, -1)[0]).abs().mean() + (dr - warp(dl, dr * w, 1)[0]).abs().mean()
+    return ap + 0.2 * ds + 0.1 * lr
+
+
+class Pool:
+    def __init__(s, n):
+        s.n, s.imgs = n, []
+
+    def query(s, x):
+        out = []
+        for i in range(x.shape[0]):
+            im = x[i : i + 1]
+            if len(s.imgs) < s.n:
+                s.imgs.append(im.clone())
+                out.append(im)
+            elif torch.rand(1).item() > 0.5:
+                j = int(torch.randint(0, s.n, (1,)))
+                out.append(s.imgs[j])
+                s.imgs[j] = im.clone()
+            else:
+                out.append(im)
+        return torch.cat(out, 0)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--width", type=float, default=1.0)
+    ap.add_argument("--smn-width", type=float, default=None)
+    ap.add_argument("--size", default="512x384")
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--iters", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--pool", type=int, default=50)
+    a = ap.parse_args()
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    w, h = map(int, a.size.split("x"))
+    sw = a.smn_width if a.smn_width is not None else a.width
+    torch.manual_seed(0)
+    F, GA, GB = Enc(a.width, 4), Dec(a.width, 4), Dec(a.width, 4)
+    DA, DB = PatchGan(a.width), PatchGan(a.width)
+    for m in (F, GA, GB, DA, DB):
+        m.apply(gauss)
+    S = DispNet(12, sw)
+    stn = list(F.parameters()) + list(GA.parameters()) + list(GB.parameters())
+    opt_d = torch.optim.Adam(list(DA.parameters()) + list(DB.parameters()), 2e-4, betas=(0.5, 0.999))
+    opt_g = torch.optim.Adam(stn, 2e-4, betas=(0.5, 0.999))
+    opt_s = torch.optim.Adam(S.parameters(), 2e-4, betas=(0.9, 0.999))
+    opt_x = torch.optim.Adam(stn, 2e-4, betas=(0.5, 0.999))
+    pa, pb = Pool(a.pool), Pool(a.pool)
+    flip = lambda x: torch.where(torch.rand(x.shape[0], 1, 1, 1) < 0.5, x.flip(3), x)
+    unit = lambda x: (x + 1) * 0.5
+    times, steps = [], [[], [], [], []]
+    for it in range(2 + a.iters):
+        A = torch.rand(a.batch, 3, h, w) * 2 - 1
+        B = torch.rand(a.batch, 3, h, w) * 2 - 1
+        t0 = time.perf_counter()
+        tt = t0
+        ai, bi = flip(A), flip(B)
+        xa, xb = F(ai), F(bi)
+        fb, fa = GB(xa), GA(xb)
+        ca, cb = GA(F(fb)), GB(F(fa))
+        ra, rb = GA(xa), GB(xb)
+        # Step 1
+        opt_d.zero_grad()
+        la = 0.5 * ((DA(ai) - 1) ** 2).mean() + 0.5 * (DA(pa.query(fa.detach())) ** 2).mean()
+        lb = 0.5 * ((DB(bi) - 1) ** 2).mean() + 0.5 * (DB(pb.query(fb.detach())) ** 2).mean()
+        (la + lb).backward()
+        opt_d.step()
+        t1 = time.perf_counter(); s1 = t1 - tt; tt = t1
+        # Step 2
+        for p in list(DA.parameters()) + list(DB.parameters()):
+            p.requires_grad_(False)
+        opt_g.zero_grad()
+        adv = ((DA(fa) - 1) ** 2).mean() + ((DB(fb) - 1) ** 2).mean()
+        lg = adv + 10 * ((ca - ai).abs().mean() + (cb - bi).abs().mean()) + 5 * ((ra - ai).abs().mean() + (rb - bi).abs().mean())
+        lg.backward()
+        opt_g.step()
+        for p in list(DA.parameters()) + list(DB.parameters()):
+            p.requires_grad_(True)
+        t1 = time.perf_counter(); s2 = t1 - tt; tt = t1
+        # Step 3 (graph kept for step 4, as xstereo does)
+        fbl, far = GB(F(A)), GA(F(B))
+        opt_s.zero_grad()
+        x = torch.cat([inorm(torch.cat([A, fbl.detach()], 1)), inorm(torch.cat([far.detach(), B], 1))], 1)
+        disp = S(x)
+        ls = smn_loss(disp, unit(fbl.detach()), unit(B))
+        ls.backward()
+        opt_s.step()
+        t1 = time.perf_counter(); s3 = t1 - tt; tt = t1
+        # Step 4
+        opt_x.zero_grad()
+        up = lambda d: Fn.interpolate(d.detach(), size=(h, w), mode="bilinear", align_corners=False) * w
+        dl, dr = up(disp[0][:, 0:1]), up(disp[0][:, 1:2])
+        wr, ml = warp(B, dl, -1)
+        wl, mr = warp(A, dr, 1)
+        lx = 20 * (masked_mean((fbl - wr).abs(), ml) + masked_mean((far - wl).abs(), mr))
+        lx.backward()
+        opt_x.step()
+        t1 = time.perf_counter(); s4 = t1 - tt
+        if it >= 2:
+            times.append(t1 - t0)
+            for k, v in enumerate((s1, s2, s3, s4)):
+                steps[k].append(v)
+    A1 = torch.rand(1, 3, h, w) * 2 - 1
+    B1 = torch.rand(1, 3, h, w) * 2 - 1
+    inf = []
+    with torch.no_grad():
+        for it in range(2 + max(3, a.iters)):
+            t0 = time.perf_counter()
+            x = torch.cat([inorm(torch.cat([A1, GB(F(A1))], 1)), inorm(torch.cat([GA(F(B1)), B1], 1))], 1)
+            d = Fn.interpolate(S(x)[0][:, 0:1], size=(h, w), mode="bilinear", align_corners=False) * w
+            d.cpu()
+            if it >= 2:
+                inf.append(time.perf_counter() - t0)
+    med = statistics.median
+    print(json.dumps({
+        "impl": "pytorch-eager", "torch": torch.__version__,
+        "iteration_s": med(times), "steps_s": {"d": med(steps[0]), "g": med(steps[1]), "smn": med(steps[2]), "aux": med(steps[3])},
+        "infer_s": med(inf), "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "size": f"{w}x{h}", "batch": a.batch, "threads": torch.get_num_threads(), "device": "cpu", "iters": a.iters,
+    }))
+
+
+if __name__ == "__main__":
+    main()
