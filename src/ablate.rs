@@ -44,17 +44,10 @@ pub struct RowResult {
 /// Trains (or resumes, so a rerun only finishes what is missing) and evaluates every row.
 pub fn ablate(o: &AblateOptions) -> Result<Vec<RowResult>> {
     let mut results = vec![];
-    let rows: Vec<(&str, &str)> = ROWS
-        .iter()
-        .copied()
-        .filter(|(n, _)| o.rows.is_empty() || o.rows.iter().any(|r| r == n))
-        .collect();
+    let rows: Vec<(&str, &str)> =
+        ROWS.iter().copied().filter(|(n, _)| o.rows.is_empty() || o.rows.iter().any(|r| r == n)).collect();
     if rows.is_empty() {
-        bail!(
-            "--rows {:?}: none of the known rows {:?}",
-            o.rows,
-            ROWS.iter().map(|r| r.0).collect::<Vec<_>>()
-        );
+        bail!("--rows {:?}: none of the known rows {:?}", o.rows, ROWS.iter().map(|r| r.0).collect::<Vec<_>>());
     }
     for (name, label) in rows {
         let overlay = o.overlays_dir.join(format!("{name}.toml"));
@@ -76,15 +69,8 @@ pub fn ablate(o: &AblateOptions) -> Result<Vec<RowResult>> {
         })?;
         let model = Model::load(&ckpt, o.device)?;
         let values = evaluate(&model, &o.eval_data, o.eval_format)?;
-        std::fs::write(
-            run_dir.join("eval.json"),
-            serde_json::to_string_pretty(&values)?,
-        )?;
-        results.push(RowResult {
-            name: name.into(),
-            label: label.into(),
-            values,
-        });
+        std::fs::write(run_dir.join("eval.json"), serde_json::to_string_pretty(&values)?)?;
+        results.push(RowResult { name: name.into(), label: label.into(), values });
     }
     write_tables(&o.out, &results)?;
     Ok(results)
@@ -115,9 +101,7 @@ pub fn evaluate(model: &Model, data: &Path, format: DataFormat) -> Result<Vec<(S
             v.push(("s/pair".into(), r.seconds_per_pair));
             Ok(v)
         }
-        f => bail!(
-            "ablate: evaluation data in format {f:?} is not supported (use folder or pittsstereo)"
-        ),
+        f => bail!("ablate: evaluation data in format {f:?} is not supported (use folder or pittsstereo)"),
     }
 }
 
@@ -128,31 +112,13 @@ pub fn write_tables(out: &Path, rows: &[RowResult]) -> Result<()> {
     let cols: Vec<&String> = first.values.iter().map(|v| &v.0).collect();
     let mut md = format!(
         "| Method | {} |\n|---|{}\n",
-        cols.iter()
-            .map(|c| c.as_str())
-            .collect::<Vec<_>>()
-            .join(" | "),
+        cols.iter().map(|c| c.as_str()).collect::<Vec<_>>().join(" | "),
         "---|".repeat(cols.len())
     );
-    let mut csv = format!(
-        "row,method,{}\n",
-        cols.iter()
-            .map(|c| c.replace(',', ";"))
-            .collect::<Vec<_>>()
-            .join(",")
-    );
+    let mut csv = format!("row,method,{}\n", cols.iter().map(|c| c.replace(',', ";")).collect::<Vec<_>>().join(","));
     for r in rows {
-        let vals: Vec<String> = r
-            .values
-            .iter()
-            .map(|v| {
-                if v.1.is_nan() {
-                    "-".into()
-                } else {
-                    format!("{:.3}", v.1)
-                }
-            })
-            .collect();
+        let vals: Vec<String> =
+            r.values.iter().map(|v| if v.1.is_nan() { "-".into() } else { format!("{:.3}", v.1) }).collect();
         md.push_str(&format!("| {} | {} |\n", r.label, vals.join(" | ")));
         csv.push_str(&format!("{},{},{}\n", r.name, r.label, vals.join(",")));
     }

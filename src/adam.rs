@@ -25,17 +25,7 @@ impl Adam {
         params.sort_by(|a, b| a.0.cmp(&b.0));
         let m = params.iter().map(|(_, p)| p.zeros_like()).collect();
         let v = params.iter().map(|(_, p)| p.zeros_like()).collect();
-        Adam {
-            name: name.to_string(),
-            lr,
-            beta1: betas.0,
-            beta2: betas.1,
-            eps,
-            t: 0,
-            params,
-            m,
-            v,
-        }
+        Adam { name: name.to_string(), lr, beta1: betas.0, beta2: betas.1, eps, t: 0, params, m, v }
     }
 
     pub fn zero_grad(&mut self) {
@@ -52,21 +42,13 @@ impl Adam {
         let step_size = self.lr / bc1;
         let bc2_sqrt = bc2.sqrt();
         tch::no_grad(|| {
-            for ((_, p), (m, v)) in self
-                .params
-                .iter_mut()
-                .zip(self.m.iter_mut().zip(self.v.iter_mut()))
-            {
+            for ((_, p), (m, v)) in self.params.iter_mut().zip(self.m.iter_mut().zip(self.v.iter_mut())) {
                 let g = p.grad();
                 if !g.defined() {
                     continue;
                 }
-                let _ = m
-                    .g_mul_scalar_(self.beta1)
-                    .g_add_(&(&g * (1.0 - self.beta1)));
-                let _ = v
-                    .g_mul_scalar_(self.beta2)
-                    .g_add_(&(g.square() * (1.0 - self.beta2)));
+                let _ = m.g_mul_scalar_(self.beta1).g_add_(&(&g * (1.0 - self.beta1)));
+                let _ = v.g_mul_scalar_(self.beta2).g_add_(&(g.square() * (1.0 - self.beta2)));
                 let denom = v.sqrt() / bc2_sqrt + self.eps;
                 let _ = p.g_sub_(&(&*m / denom * step_size));
             }
@@ -89,15 +71,9 @@ impl Adam {
             for (i, (k, p)) in self.params.iter().enumerate() {
                 for (which, dst) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
                     let key = format!("{}.{which}.{k}", self.name);
-                    let Some(src) = saved.get(&key) else {
-                        bail!("optimiser state has no tensor {key}")
-                    };
+                    let Some(src) = saved.get(&key) else { bail!("optimiser state has no tensor {key}") };
                     if src.size() != p.size() {
-                        bail!(
-                            "optimiser state {key} has shape {:?}, the parameter {:?}",
-                            src.size(),
-                            p.size()
-                        );
+                        bail!("optimiser state {key} has shape {:?}, the parameter {:?}", src.size(), p.size());
                     }
                     dst.copy_(src);
                 }

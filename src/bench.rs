@@ -34,9 +34,7 @@ pub fn peak_rss_mb() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmHWM:"))
-                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+            s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
         })
         .map(|kb| kb / 1024.0)
         .unwrap_or(f64::NAN)
@@ -88,8 +86,8 @@ pub fn bench_train(
         if i >= warm {
             it_s.push(t0.elapsed().as_secs_f64());
             wait_s.push((loader.waited - waited0).as_secs_f64());
-            for k in 0..4 {
-                steps[k].push(rep.step_s[k]);
+            for (k, s) in steps.iter_mut().enumerate() {
+                s.push(rep.step_s[k]);
             }
         }
     }
@@ -129,14 +127,7 @@ pub fn bench_train(
 }
 
 /// The warper and the SMN loss at `w` x `h`, batch `n`, forward and backward: median seconds.
-pub fn bench_losses(
-    device: Device,
-    n: i64,
-    w: i64,
-    h: i64,
-    iters: usize,
-    threads: usize,
-) -> serde_json::Value {
+pub fn bench_losses(device: Device, n: i64, w: i64, h: i64, iters: usize, threads: usize) -> serde_json::Value {
     let opts = (Kind::Float, device);
     let img = Tensor::rand([n, 3, h, w], opts).set_requires_grad(true);
     let disp_px = (Tensor::rand([n, 1, h, w], opts) * 20.0).set_requires_grad(true);
@@ -157,24 +148,11 @@ pub fn bench_losses(
         }
     }
     // SMN loss on 4 scales of a 2-channel disparity pyramid (1/2 .. 1/16), images at full size.
-    let scales: Vec<Tensor> = (1..=4)
-        .map(|s| (Tensor::rand([n, 2, h >> s, w >> s], opts) * 0.05).set_requires_grad(true))
-        .collect();
-    let disp = Disparities {
-        scales: scales.iter().map(|t| t.shallow_clone()).collect(),
-    };
-    let (l, r) = (
-        Tensor::rand([n, 3, h, w], opts),
-        Tensor::rand([n, 3, h, w], opts),
-    );
-    let wt = SmnWeights {
-        alpha_ap: 1.0,
-        alpha_ds: 0.2,
-        alpha_lr: 0.1,
-        ssim_alpha: 0.9,
-        window: 5,
-        scales: 4,
-    };
+    let scales: Vec<Tensor> =
+        (1..=4).map(|s| (Tensor::rand([n, 2, h >> s, w >> s], opts) * 0.05).set_requires_grad(true)).collect();
+    let disp = Disparities { scales: scales.iter().map(|t| t.shallow_clone()).collect() };
+    let (l, r) = (Tensor::rand([n, 3, h, w], opts), Tensor::rand([n, 3, h, w], opts));
+    let wt = SmnWeights { alpha_ap: 1.0, alpha_ds: 0.2, alpha_lr: 0.1, ssim_alpha: 0.9, window: 5, scales: 4 };
     let mut smn_f = vec![];
     let mut smn_fb = vec![];
     for i in 0..iters + 2 {

@@ -61,9 +61,7 @@ pub fn resolve(dir: &Path) -> Result<PathBuf> {
     if !dir.exists() {
         bail!("checkpoint folder {} does not exist", dir.display());
     }
-    if dir.join(STATE_FILE).exists()
-        || dir.join(CONFIG_FILE).exists() && dir.join(group_file("smn")).exists()
-    {
+    if dir.join(STATE_FILE).exists() || dir.join(CONFIG_FILE).exists() && dir.join(group_file("smn")).exists() {
         return Ok(dir.to_path_buf());
     }
     match list(dir).pop() {
@@ -78,25 +76,15 @@ pub fn resolve(dir: &Path) -> Result<PathBuf> {
 /// The resolved config stored in a checkpoint folder.
 pub fn read_config(ckpt: &Path) -> Result<Config> {
     let p = ckpt.join(CONFIG_FILE);
-    let text = std::fs::read_to_string(&p).with_context(|| {
-        format!(
-            "checkpoint {} is incomplete: cannot read {}",
-            ckpt.display(),
-            p.display()
-        )
-    })?;
+    let text = std::fs::read_to_string(&p)
+        .with_context(|| format!("checkpoint {} is incomplete: cannot read {}", ckpt.display(), p.display()))?;
     Config::from_toml_str(&text, &p.display().to_string())
 }
 
 pub fn read_state(ckpt: &Path) -> Result<TrainState> {
     let p = ckpt.join(STATE_FILE);
-    let text = std::fs::read_to_string(&p).with_context(|| {
-        format!(
-            "checkpoint {} is incomplete: cannot read {}",
-            ckpt.display(),
-            p.display()
-        )
-    })?;
+    let text = std::fs::read_to_string(&p)
+        .with_context(|| format!("checkpoint {} is incomplete: cannot read {}", ckpt.display(), p.display()))?;
     serde_json::from_str(&text).with_context(|| format!("{}: malformed state file", p.display()))
 }
 
@@ -112,21 +100,15 @@ pub struct Extra<'a> {
 pub fn save(run: &Path, nets: &Networks, extra: &Extra, keep: usize) -> Result<PathBuf> {
     let final_dir = step_dir(run, extra.state.step);
     let parent = final_dir.parent().unwrap().to_path_buf();
-    std::fs::create_dir_all(&parent)
-        .with_context(|| format!("cannot create {}", parent.display()))?;
-    let tmp = parent.join(format!(
-        ".tmp-step-{:08}-{}",
-        extra.state.step,
-        std::process::id()
-    ));
+    std::fs::create_dir_all(&parent).with_context(|| format!("cannot create {}", parent.display()))?;
+    let tmp = parent.join(format!(".tmp-step-{:08}-{}", extra.state.step, std::process::id()));
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp)?;
     }
     std::fs::create_dir_all(&tmp)?;
     let write = || -> Result<()> {
         for (group, vs) in nets.groups() {
-            vs.save(tmp.join(group_file(group)))
-                .with_context(|| format!("writing {group} weights"))?;
+            vs.save(tmp.join(group_file(group))).with_context(|| format!("writing {group} weights"))?;
         }
         if !extra.optim.is_empty() {
             Tensor::write_safetensors(&extra.optim, tmp.join(OPTIM_FILE))?;
@@ -136,10 +118,7 @@ pub fn save(run: &Path, nets: &Networks, extra: &Extra, keep: usize) -> Result<P
         }
         std::fs::write(tmp.join(CONFIG_FILE), extra.config.to_toml())?;
         // The state file goes last: a folder without it is not a checkpoint.
-        std::fs::write(
-            tmp.join(STATE_FILE),
-            serde_json::to_string_pretty(extra.state)?,
-        )?;
+        std::fs::write(tmp.join(STATE_FILE), serde_json::to_string_pretty(extra.state)?)?;
         Ok(())
     };
     if let Err(e) = write() {
@@ -147,11 +126,7 @@ pub fn save(run: &Path, nets: &Networks, extra: &Extra, keep: usize) -> Result<P
         return Err(e.context(format!("cannot write checkpoint {}", final_dir.display())));
     }
     if final_dir.exists() {
-        let old = parent.join(format!(
-            ".old-step-{:08}-{}",
-            extra.state.step,
-            std::process::id()
-        ));
+        let old = parent.join(format!(".old-step-{:08}-{}", extra.state.step, std::process::id()));
         std::fs::rename(&final_dir, &old)?;
         std::fs::rename(&tmp, &final_dir)?;
         let _ = std::fs::remove_dir_all(&old);
@@ -185,8 +160,7 @@ pub fn load_group(vs: &nn::VarStore, file: &Path) -> Result<()> {
         .iter()
         .filter_map(|(k, v)| {
             let s = saved.get(k)?;
-            (s.size() != v.size())
-                .then(|| format!("{k} (file {:?}, network {:?})", s.size(), v.size()))
+            (s.size() != v.size()).then(|| format!("{k} (file {:?}, network {:?})", s.size(), v.size()))
         })
         .collect();
     if !missing.is_empty() || !unexpected.is_empty() || !shapes.is_empty() {
@@ -201,21 +175,18 @@ pub fn load_group(vs: &nn::VarStore, file: &Path) -> Result<()> {
             }
             s
         };
-        let mut msg = format!("{} does not match the network built from this config (a checkpoint from another architecture?)", file.display());
+        let mut msg = format!(
+            "{} does not match the network built from this config (a checkpoint from another architecture?)",
+            file.display()
+        );
         if !shapes.is_empty() {
             msg.push_str(&format!("\n  shape mismatch: {}", show(shapes)));
         }
         if !missing.is_empty() {
-            msg.push_str(&format!(
-                "\n  missing from the file: {}",
-                show(missing.into_iter().cloned().collect())
-            ));
+            msg.push_str(&format!("\n  missing from the file: {}", show(missing.into_iter().cloned().collect())));
         }
         if !unexpected.is_empty() {
-            msg.push_str(&format!(
-                "\n  not in the network: {}",
-                show(unexpected.into_iter().cloned().collect())
-            ));
+            msg.push_str(&format!("\n  not in the network: {}", show(unexpected.into_iter().cloned().collect())));
         }
         bail!(msg);
     }
@@ -239,8 +210,5 @@ pub fn read_tensors(file: &Path) -> Result<HashMap<String, Tensor>> {
     if !file.exists() {
         return Ok(HashMap::new());
     }
-    Ok(Tensor::read_safetensors(file)
-        .with_context(|| format!("cannot read {}", file.display()))?
-        .into_iter()
-        .collect())
+    Ok(Tensor::read_safetensors(file).with_context(|| format!("cannot read {}", file.display()))?.into_iter().collect())
 }

@@ -246,10 +246,7 @@ impl Config {
     /// Checks values that parse but make no sense, naming the key.
     pub fn validate(&self) -> Result<()> {
         let (w, h) = self.input_size();
-        for (key, v) in [
-            ("data.width", self.data.width),
-            ("data.height", self.data.height),
-        ] {
+        for (key, v) in [("data.width", self.data.width), ("data.height", self.data.height)] {
             if v < 64 {
                 bail!("config: {key} = {v}: must be at least 64");
             }
@@ -261,20 +258,14 @@ impl Config {
             bail!("config: the crop (data.crop_width x data.crop_height) is larger than data.width x data.height");
         }
         for (what, (w, h)) in [
-            (
-                "data.width x data.height",
-                (self.data.width, self.data.height),
-            ),
+            ("data.width x data.height", (self.data.width, self.data.height)),
             ("data.crop_width x data.crop_height", (w, h)),
         ] {
             if w % 64 != 0 || h % 64 != 0 {
                 bail!("config: {what} = {w}x{h} must be divisible by 64 (DispNet has 6 stride-2 levels)");
             }
         }
-        for (key, v) in [
-            ("model.stn_width", self.model.stn_width),
-            ("model.smn_width", self.model.smn_width),
-        ] {
+        for (key, v) in [("model.stn_width", self.model.stn_width), ("model.smn_width", self.model.smn_width)] {
             if !(v > 0.0 && v <= 4.0) {
                 bail!("config: {key} = {v}: must be in (0, 4]");
             }
@@ -282,32 +273,30 @@ impl Config {
         if self.train.batch == 0 {
             bail!("config: train.batch must be at least 1");
         }
-        if !(self.train.lr > 0.0) {
+        if self.train.lr.is_nan() || self.train.lr <= 0.0 {
             bail!("config: train.lr = {}: must be positive", self.train.lr);
         }
         if !(0.0..=1.0).contains(&self.train.flip_prob) {
-            bail!(
-                "config: train.flip_prob = {}: must be in [0, 1]",
-                self.train.flip_prob
-            );
+            bail!("config: train.flip_prob = {}: must be in [0, 1]", self.train.flip_prob);
         }
         if self.loss.scales == 0 || self.loss.scales > 4 {
-            bail!(
-                "config: loss.scales = {}: must be 1..4 (the SMN returns 4 scales)",
-                self.loss.scales
-            );
+            bail!("config: loss.scales = {}: must be 1..4 (the SMN returns 4 scales)", self.loss.scales);
         }
         if self.loss.ssim_window < 1 || self.loss.ssim_window % 2 == 0 {
-            bail!(
-                "config: loss.ssim_window = {}: must be odd and positive",
-                self.loss.ssim_window
-            );
+            bail!("config: loss.ssim_window = {}: must be odd and positive", self.loss.ssim_window);
         }
         if self.train.iterations == 0 && self.train.epochs + self.train.warmup_epochs == 0 {
             bail!("config: no budget: set train.iterations or train.epochs");
         }
         if self.train.iterations > 0 && self.train.warmup_iterations > self.train.iterations {
             bail!("config: train.warmup_iterations exceeds train.iterations");
+        }
+        for (key, v) in
+            [("train.log_every", self.train.log_every), ("train.checkpoint_every", self.train.checkpoint_every)]
+        {
+            if v == 0 {
+                bail!("config: {key} must be at least 1");
+            }
         }
         if self.train.keep_checkpoints == 0 {
             bail!("config: train.keep_checkpoints must be at least 1");
@@ -317,19 +306,14 @@ impl Config {
                 bail!("config: model.smn_input = \"concat\" needs a translator (model.translator is \"none\")");
             }
             if self.loss.supervision != Supervision::Cross {
-                bail!(
-                    "config: loss.supervision must be \"cross\" when model.translator is \"none\""
-                );
+                bail!("config: loss.supervision must be \"cross\" when model.translator is \"none\"");
             }
             if self.loss.aux {
                 bail!("config: loss.aux needs a translator (model.translator is \"none\")");
             }
         }
         if self.data.format != DataFormat::Procedural && self.data.root.is_empty() {
-            bail!(
-                "config: data.root must be set for data.format = {:?}",
-                self.data.format
-            );
+            bail!("config: data.root must be set for data.format = {:?}", self.data.format);
         }
         if self.data.workers == 0 || self.data.prefetch == 0 {
             bail!("config: data.workers and data.prefetch must be at least 1");
@@ -342,18 +326,13 @@ impl Config {
     }
 
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self> {
-        let cfg: Config = toml::from_str(text)
-            .map_err(|e| anyhow::anyhow!("{origin}: {}", e.message().trim()))?;
+        let cfg: Config = toml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {}", e.message().trim()))?;
         cfg.validate().with_context(|| format!("in {origin}"))?;
         Ok(cfg)
     }
 
     /// Loads a preset, merges overlays and `key=value` settings in order, and validates.
-    pub fn load(
-        base: Option<&Path>,
-        overlays: &[impl AsRef<Path>],
-        sets: &[String],
-    ) -> Result<Self> {
+    pub fn load(base: Option<&Path>, overlays: &[impl AsRef<Path>], sets: &[String]) -> Result<Self> {
         let mut tree = toml::Table::new();
         let mut origin = String::from("built-in defaults");
         if let Some(base) = base {
@@ -374,22 +353,17 @@ impl Config {
 }
 
 fn read_table(path: &Path) -> Result<toml::Table> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read config file {}", path.display()))?;
-    let table: toml::Table = toml::from_str(&text).map_err(|e| {
-        anyhow::anyhow!("{}: not valid TOML: {}", path.display(), e.message().trim())
-    })?;
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read config file {}", path.display()))?;
+    let table: toml::Table = toml::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("{}: not valid TOML: {}", path.display(), e.message().trim()))?;
     // Parse the file on its own too, so that an unknown key is reported against the file it is in.
-    let _: Config = toml::from_str(&text)
-        .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.message().trim()))?;
+    let _: Config = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.message().trim()))?;
     Ok(table)
 }
 
 /// `section.key=value`; the value is read as TOML (numbers, booleans, "strings") or else as a bare string.
 pub fn parse_set(s: &str) -> Result<toml::Table> {
-    let (key, value) = s
-        .split_once('=')
-        .with_context(|| format!("--set {s}: expected key=value"))?;
+    let (key, value) = s.split_once('=').with_context(|| format!("--set {s}: expected key=value"))?;
     let key = key.trim();
     let value = value.trim();
     let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))

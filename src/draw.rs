@@ -41,11 +41,7 @@ impl Canvas {
         let n = ((x1 - x0).abs().max((y1 - y0).abs()).ceil() as usize).max(1);
         for i in 0..=n {
             let t = i as f64 / n as f64;
-            self.put(
-                (x0 + (x1 - x0) * t).round() as i64,
-                (y0 + (y1 - y0) * t).round() as i64,
-                c,
-            );
+            self.put((x0 + (x1 - x0) * t).round() as i64, (y0 + (y1 - y0) * t).round() as i64, c);
         }
     }
 
@@ -71,10 +67,8 @@ impl Canvas {
         for yy in 0..img.h {
             for xx in 0..img.w {
                 let i = yy * img.w + xx;
-                let v = |c: usize| {
-                    (img.data[(if img.c == 1 { 0 } else { c }) * n + i].clamp(0.0, 1.0) * 255.0
-                        + 0.5) as u8
-                };
+                let v =
+                    |c: usize| (img.data[(if img.c == 1 { 0 } else { c }) * n + i].clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
                 self.put(x + xx as i64, y + yy as i64, [v(0), v(1), v(2)]);
             }
         }
@@ -147,34 +141,12 @@ fn glyph(c: char) -> u16 {
 /// The turbo colour map (Mikhailov 2019, polynomial approximation), t in [0, 1].
 pub fn turbo(t: f32) -> [f32; 3] {
     let t = t.clamp(0.0, 1.0) as f64;
-    let poly = |c: [f64; 6]| {
-        (c[0] + t * (c[1] + t * (c[2] + t * (c[3] + t * (c[4] + t * c[5]))))).clamp(0.0, 1.0) as f32
-    };
+    let poly =
+        |c: [f64; 6]| (c[0] + t * (c[1] + t * (c[2] + t * (c[3] + t * (c[4] + t * c[5]))))).clamp(0.0, 1.0) as f32;
     [
-        poly([
-            0.13572138,
-            4.61539260,
-            -42.66032258,
-            132.13108234,
-            -152.94239396,
-            59.28637943,
-        ]),
-        poly([
-            0.09140261,
-            2.19418839,
-            4.84296658,
-            -14.18503333,
-            4.27729857,
-            2.82956604,
-        ]),
-        poly([
-            0.10667330,
-            12.64194608,
-            -60.58204836,
-            110.36276771,
-            -89.90310912,
-            27.34824973,
-        ]),
+        poly([0.13572138, 4.61539260, -42.66032258, 132.13108234, -152.94239396, 59.28637943]),
+        poly([0.09140261, 2.19418839, 4.84296658, -14.18503333, 4.27729857, 2.82956604]),
+        poly([0.10667330, 12.64194608, -60.58204836, 110.36276771, -89.90310912, 27.34824973]),
     ]
 }
 
@@ -198,15 +170,10 @@ pub fn finite_range(values: &[f32]) -> (f32, f32) {
 pub fn colorize(values: &[f32], w: usize, h: usize, range: (f32, f32)) -> Image {
     let n = w * h;
     let mut out = Image::new(3, h, w);
-    for i in 0..n {
-        let v = values[i];
-        let rgb = if v.is_finite() {
-            turbo((v - range.0) / (range.1 - range.0))
-        } else {
-            [0.0; 3]
-        };
-        for c in 0..3 {
-            out.data[c * n + i] = rgb[c];
+    for (i, &v) in values.iter().enumerate().take(n) {
+        let rgb = if v.is_finite() { turbo((v - range.0) / (range.1 - range.0)) } else { [0.0; 3] };
+        for (c, val) in rgb.iter().enumerate() {
+            out.data[c * n + i] = *val;
         }
     }
     out
@@ -226,41 +193,23 @@ pub fn disparity_picture(values: &[f32], w: usize, h: usize, range: (f32, f32)) 
     let y = (h + bar) as i64 + 2;
     cv.text(2, y, &format!("{:.2}", range.0), scale, [0, 0, 0]);
     let hi = format!("{:.2} PX", range.1);
-    cv.text(
-        w as i64 - text_width(&hi, scale) - 2,
-        y,
-        &hi,
-        scale,
-        [0, 0, 0],
-    );
+    cv.text(w as i64 - text_width(&hi, scale) - 2, y, &hi, scale, [0, 0, 0]);
     cv
 }
 
 /// A grid of labelled tiles: one row per sample, one column per named image.
 pub fn image_grid(columns: &[&str], rows: &[Vec<Image>]) -> Canvas {
-    let (tw, th) = rows
-        .first()
-        .and_then(|r| r.first())
-        .map(|i| (i.w, i.h))
-        .unwrap_or((64, 64));
+    let (tw, th) = rows.first().and_then(|r| r.first()).map(|i| (i.w, i.h)).unwrap_or((64, 64));
     let scale = if tw >= 200 { 2 } else { 1 };
     let head = (5 * scale + 6) as usize;
     let pad = 2;
-    let mut cv = Canvas::new(
-        columns.len() * (tw + pad) + pad,
-        head + rows.len() * (th + pad) + pad,
-        [255, 255, 255],
-    );
+    let mut cv = Canvas::new(columns.len() * (tw + pad) + pad, head + rows.len() * (th + pad) + pad, [255, 255, 255]);
     for (j, name) in columns.iter().enumerate() {
         cv.text((pad + j * (tw + pad)) as i64, 3, name, scale, [0, 0, 0]);
     }
     for (i, row) in rows.iter().enumerate() {
         for (j, img) in row.iter().enumerate() {
-            cv.blit(
-                img,
-                (pad + j * (tw + pad)) as i64,
-                (head + pad + i * (th + pad)) as i64,
-            );
+            cv.blit(img, (pad + j * (tw + pad)) as i64, (head + pad + i * (th + pad)) as i64);
         }
     }
     cv
@@ -272,22 +221,10 @@ pub fn plot_curves(series: &[(String, Vec<(f64, f64)>)]) -> Canvas {
     let cols = 3usize;
     let rows = series.len().div_ceil(cols).max(1);
     let mut cv = Canvas::new(cols * pw, rows * ph, [255, 255, 255]);
-    let colours = [
-        [31, 119, 180],
-        [214, 39, 40],
-        [44, 160, 44],
-        [148, 103, 189],
-        [255, 127, 14],
-        [23, 190, 207],
-    ];
+    let colours = [[31, 119, 180], [214, 39, 40], [44, 160, 44], [148, 103, 189], [255, 127, 14], [23, 190, 207]];
     for (k, (name, pts)) in series.iter().enumerate() {
         let (ox, oy) = (((k % cols) * pw) as f64, ((k / cols) * ph) as f64);
-        let (l, r, t, b) = (
-            ox + 44.0,
-            ox + pw as f64 - 10.0,
-            oy + 18.0,
-            oy + ph as f64 - 16.0,
-        );
+        let (l, r, t, b) = (ox + 44.0, ox + pw as f64 - 10.0, oy + 18.0, oy + ph as f64 - 16.0);
         cv.text(ox as i64 + 44, oy as i64 + 4, name, 2, [0, 0, 0]);
         cv.line(l, b, r, b, [120, 120, 120]);
         cv.line(l, t, l, b, [120, 120, 120]);
@@ -295,42 +232,19 @@ pub fn plot_curves(series: &[(String, Vec<(f64, f64)>)]) -> Canvas {
         if finite.is_empty() {
             continue;
         }
-        let (x0, x1) = (
-            finite[0].0,
-            finite[finite.len() - 1].0.max(finite[0].0 + 1.0),
-        );
-        let (mut y0, mut y1) = finite
-            .iter()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
-                (a.min(p.1), b.max(p.1))
-            });
+        let (x0, x1) = (finite[0].0, finite[finite.len() - 1].0.max(finite[0].0 + 1.0));
+        let (mut y0, mut y1) =
+            finite.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)));
         if y1 - y0 < 1e-12 {
             y0 -= 0.5;
             y1 += 0.5;
         }
         cv.text(ox as i64 + 2, t as i64, &short(y1), 1, [0, 0, 0]);
         cv.text(ox as i64 + 2, b as i64 - 5, &short(y0), 1, [0, 0, 0]);
-        cv.text(
-            l as i64,
-            b as i64 + 4,
-            &format!("{}", x0 as i64),
-            1,
-            [0, 0, 0],
-        );
+        cv.text(l as i64, b as i64 + 4, &format!("{}", x0 as i64), 1, [0, 0, 0]);
         let last = format!("{}", x1 as i64);
-        cv.text(
-            r as i64 - text_width(&last, 1),
-            b as i64 + 4,
-            &last,
-            1,
-            [0, 0, 0],
-        );
-        let px = |p: &(f64, f64)| {
-            (
-                l + (p.0 - x0) / (x1 - x0) * (r - l),
-                b - (p.1 - y0) / (y1 - y0) * (b - t),
-            )
-        };
+        cv.text(r as i64 - text_width(&last, 1), b as i64 + 4, &last, 1, [0, 0, 0]);
+        let px = |p: &(f64, f64)| (l + (p.0 - x0) / (x1 - x0) * (r - l), b - (p.1 - y0) / (y1 - y0) * (b - t));
         let c = colours[k % colours.len()];
         for wnd in finite.windows(2) {
             let (a, bb) = (px(wnd[0]), px(wnd[1]));

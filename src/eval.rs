@@ -22,8 +22,7 @@ pub struct DenseMetrics {
 
 /// Metrics over the pixels where the ground truth is finite (bad-N in percent).
 pub fn dense_metrics(pred: &[f32], gt: &[f32]) -> DenseMetrics {
-    let (mut se, mut ae, mut b1, mut b2, mut b3, mut n) =
-        (0f64, 0f64, 0usize, 0usize, 0usize, 0usize);
+    let (mut se, mut ae, mut b1, mut b2, mut b3, mut n) = (0f64, 0f64, 0usize, 0usize, 0usize, 0usize);
     for (&p, &g) in pred.iter().zip(gt) {
         if !g.is_finite() {
             continue;
@@ -95,11 +94,7 @@ pub fn eval_dense(
     }
     let mean = mean_dense(&scenes.iter().map(|s| s.1.clone()).collect::<Vec<_>>());
     let n = scenes.len() as f64;
-    Ok(DenseReport {
-        scenes,
-        mean,
-        seconds_per_pair: secs / n,
-    })
+    Ok(DenseReport { scenes, mean, seconds_per_pair: secs / n })
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -127,26 +122,11 @@ pub fn material_report(sums: &[(f64, usize); 8], pairs: usize, secs: f64) -> Mat
     let classes: Vec<(String, f64, usize)> = CLASSES
         .iter()
         .zip(sums)
-        .map(|(n, (se, c))| {
-            (
-                n.to_string(),
-                if *c > 0 {
-                    (se / *c as f64).sqrt()
-                } else {
-                    f64::NAN
-                },
-                *c,
-            )
-        })
+        .map(|(n, (se, c))| (n.to_string(), if *c > 0 { (se / *c as f64).sqrt() } else { f64::NAN }, *c))
         .collect();
     let present: Vec<f64> = classes.iter().filter(|c| c.2 > 0).map(|c| c.1).collect();
     let mean = present.iter().sum::<f64>() / present.len().max(1) as f64;
-    MaterialReport {
-        classes,
-        mean,
-        pairs,
-        seconds_per_pair: secs / pairs.max(1) as f64,
-    }
+    MaterialReport { classes, mean, pairs, seconds_per_pair: secs / pairs.max(1) as f64 }
 }
 
 /// Per-material evaluation on PittsStereo pairs with keypoint files.
@@ -198,13 +178,7 @@ pub fn material_markdown(name: &str, r: &MaterialReport) -> String {
     }
     s.push_str(&format!(" {} | {:.3} |\n", f(r.mean), r.seconds_per_pair));
     s.push_str("\nPoints per class: ");
-    s.push_str(
-        &r.classes
-            .iter()
-            .map(|c| format!("{} {}", c.0, c.2))
-            .collect::<Vec<_>>()
-            .join(", "),
-    );
+    s.push_str(&r.classes.iter().map(|c| format!("{} {}", c.0, c.2)).collect::<Vec<_>>().join(", "));
     s.push('\n');
     s
 }

@@ -27,12 +27,7 @@ impl Model {
         let cfg = checkpoint::read_config(&ckpt)?;
         let nets = Networks::new(&cfg, device);
         checkpoint::load_networks(&nets, &ckpt)?;
-        Ok(Model {
-            cfg,
-            nets,
-            device,
-            checkpoint: ckpt,
-        })
+        Ok(Model { cfg, nets, device, checkpoint: ckpt })
     }
 
     /// Size the networks run at (data.width x data.height; the SMN is fully convolutional).
@@ -43,13 +38,7 @@ impl Model {
     /// Left disparity in pixels of the input image, at the input's size.
     pub fn disparity(&self, left: &Image, right: &Image) -> Result<Pfm> {
         if (left.w, left.h) != (right.w, right.h) {
-            bail!(
-                "left is {}x{} but right is {}x{}",
-                left.w,
-                left.h,
-                right.w,
-                right.h
-            );
+            bail!("left is {}x{} but right is {}x{}", left.w, left.h, right.w, right.h);
         }
         for (name, img) in [("left", left), ("right", right)] {
             if img.c != 1 && img.c != 3 {
@@ -57,15 +46,13 @@ impl Model {
             }
         }
         let (w, h) = self.run_size();
-        let t =
-            |img: &Image| img.to_rgb().resize(w, h).to_tensor().to_device(self.device) * 2.0 - 1.0;
+        let t = |img: &Image| img.to_rgb().resize(w, h).to_tensor().to_device(self.device) * 2.0 - 1.0;
         let (a, b) = (t(left), t(right));
         let disp = predict(&self.nets, &self.cfg, &a, &b);
         // The SMN predicts a fraction of the width of the tensors it was trained on (the crop, if any).
         let train_w = self.cfg.input_size().0 as f64;
         let px = tch::no_grad(|| {
-            disp.left(0)
-                .upsample_bilinear2d([left.h as i64, left.w as i64], false, None, None)
+            disp.left(0).upsample_bilinear2d([left.h as i64, left.w as i64], false, None, None)
                 * (train_w * left.w as f64 / w as f64)
         });
         let img = Image::from_tensor(&px.squeeze_dim(0))?;
@@ -73,12 +60,7 @@ impl Model {
     }
 
     pub fn disparity_pair(&self, p: &RawPair) -> Result<Pfm> {
-        self.disparity(&p.left, &p.right).map_err(|e| {
-            e.context(format!(
-                "pair {} / {}",
-                p.left_path.display(),
-                p.right_path.display()
-            ))
-        })
+        self.disparity(&p.left, &p.right)
+            .map_err(|e| e.context(format!("pair {} / {}", p.left_path.display(), p.right_path.display())))
     }
 }

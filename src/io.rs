@@ -18,12 +18,7 @@ pub struct Image {
 
 impl Image {
     pub fn new(c: usize, h: usize, w: usize) -> Self {
-        Image {
-            c,
-            h,
-            w,
-            data: vec![0.0; c * h * w],
-        }
+        Image { c, h, w, data: vec![0.0; c * h * w] }
     }
 
     pub fn at(&self, ch: usize, y: usize, x: usize) -> f32 {
@@ -38,12 +33,7 @@ impl Image {
     pub fn to_rgb(&self) -> Image {
         match self.c {
             3 => self.clone(),
-            1 => Image {
-                c: 3,
-                h: self.h,
-                w: self.w,
-                data: self.data.repeat(3),
-            },
+            1 => Image { c: 3, h: self.h, w: self.w, data: self.data.repeat(3) },
             c => panic!("to_rgb on a {c}-channel image"),
         }
     }
@@ -137,26 +127,14 @@ impl Image {
 
     /// From a [C, H, W] or [1, C, H, W] tensor.
     pub fn from_tensor(t: &Tensor) -> Result<Image> {
-        let t = if t.dim() == 4 {
-            t.squeeze_dim(0)
-        } else {
-            t.shallow_clone()
-        };
+        let t = if t.dim() == 4 { t.squeeze_dim(0) } else { t.shallow_clone() };
         let s = t.size();
         if s.len() != 3 {
             bail!("expected a [C,H,W] tensor, got {s:?}");
         }
-        let t = t
-            .to_kind(Kind::Float)
-            .to_device(tch::Device::Cpu)
-            .contiguous();
+        let t = t.to_kind(Kind::Float).to_device(tch::Device::Cpu).contiguous();
         let data = Vec::<f32>::try_from(t.view([-1]))?;
-        Ok(Image {
-            c: s[0] as usize,
-            h: s[1] as usize,
-            w: s[2] as usize,
-            data,
-        })
+        Ok(Image { c: s[0] as usize, h: s[1] as usize, w: s[2] as usize, data })
     }
 }
 
@@ -178,12 +156,7 @@ pub fn read_image(path: &Path) -> Result<Image> {
     let grey = matches!(img.color().channel_count(), 1 | 2);
     if grey {
         let buf = img.to_luma32f();
-        Ok(Image {
-            c: 1,
-            h,
-            w,
-            data: buf.into_raw(),
-        })
+        Ok(Image { c: 1, h, w, data: buf.into_raw() })
     } else {
         let buf = img.to_rgb32f();
         let raw = buf.into_raw();
@@ -232,10 +205,7 @@ fn write_8bit(path: &Path, w: usize, h: usize, data: &[u8], color: image::Extend
 /// Writes a 16-bit grey PNG (for NIR renderings that keep precision).
 pub fn write_png16_grey(path: &Path, img: &Image) -> Result<()> {
     ensure_parent(path)?;
-    let data: Vec<u16> = img.data[..img.w * img.h]
-        .iter()
-        .map(|v| (v.clamp(0.0, 1.0) * 65535.0 + 0.5) as u16)
-        .collect();
+    let data: Vec<u16> = img.data[..img.w * img.h].iter().map(|v| (v.clamp(0.0, 1.0) * 65535.0 + 0.5) as u16).collect();
     let buf: image::ImageBuffer<image::Luma<u16>, Vec<u16>> =
         image::ImageBuffer::from_raw(img.w as u32, img.h as u32, data).context("image buffer")?;
     let tmp = tmp_name(path);
@@ -248,18 +218,14 @@ pub fn write_png16_grey(path: &Path, img: &Image) -> Result<()> {
 fn ensure_parent(path: &Path) -> Result<()> {
     if let Some(p) = path.parent() {
         if !p.as_os_str().is_empty() {
-            std::fs::create_dir_all(p)
-                .with_context(|| format!("cannot create folder {}", p.display()))?;
+            std::fs::create_dir_all(p).with_context(|| format!("cannot create folder {}", p.display()))?;
         }
     }
     Ok(())
 }
 
 fn tmp_name(path: &Path) -> std::path::PathBuf {
-    let mut name = path
-        .file_name()
-        .map(|s| s.to_os_string())
-        .unwrap_or_default();
+    let mut name = path.file_name().map(|s| s.to_os_string()).unwrap_or_default();
     name.push(".tmp");
     let mut tmp = path.with_file_name(name);
     // Keep the real extension last so that format guessing by extension still works.
@@ -281,19 +247,13 @@ pub struct Pfm {
 
 impl Pfm {
     pub fn grey(w: usize, h: usize, data: Vec<f32>) -> Self {
-        Pfm {
-            w,
-            h,
-            channels: 1,
-            data,
-        }
+        Pfm { w, h, channels: 1, data }
     }
 }
 
 /// Reads a PFM file (`Pf` grey or `PF` colour; either endianness; rows bottom to top in the file).
 pub fn read_pfm(path: &Path) -> Result<Pfm> {
-    let bytes =
-        std::fs::read(path).with_context(|| format!("cannot read PFM {}", path.display()))?;
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read PFM {}", path.display()))?;
     parse_pfm(&bytes).with_context(|| format!("malformed PFM {}", path.display()))
 }
 
@@ -329,11 +289,7 @@ pub fn parse_pfm(bytes: &[u8]) -> Result<Pfm> {
     let little = scale < 0.0;
     let n = w * h * channels;
     if bytes.len() < pos + 4 * n {
-        bail!(
-            "expected {} bytes of data, found {}",
-            4 * n,
-            bytes.len().saturating_sub(pos)
-        );
+        bail!("expected {} bytes of data, found {}", 4 * n, bytes.len().saturating_sub(pos));
     }
     let mut data = vec![0f32; n];
     let row = w * channels;
@@ -342,19 +298,10 @@ pub fn parse_pfm(bytes: &[u8]) -> Result<Pfm> {
         for i in 0..row {
             let off = pos + 4 * (fy * row + i);
             let b = [bytes[off], bytes[off + 1], bytes[off + 2], bytes[off + 3]];
-            data[y * row + i] = if little {
-                f32::from_le_bytes(b)
-            } else {
-                f32::from_be_bytes(b)
-            };
+            data[y * row + i] = if little { f32::from_le_bytes(b) } else { f32::from_be_bytes(b) };
         }
     }
-    Ok(Pfm {
-        w,
-        h,
-        channels,
-        data,
-    })
+    Ok(Pfm { w, h, channels, data })
 }
 
 /// Encodes a PFM, little-endian (scale -1) unless `big_endian`.
@@ -365,11 +312,7 @@ pub fn encode_pfm(p: &Pfm, big_endian: bool) -> Vec<u8> {
     let row = p.w * p.channels;
     for y in (0..p.h).rev() {
         for v in &p.data[y * row..(y + 1) * row] {
-            out.extend_from_slice(&if big_endian {
-                v.to_be_bytes()
-            } else {
-                v.to_le_bytes()
-            });
+            out.extend_from_slice(&if big_endian { v.to_be_bytes() } else { v.to_le_bytes() });
         }
     }
     out
@@ -379,8 +322,7 @@ pub fn encode_pfm(p: &Pfm, big_endian: bool) -> Vec<u8> {
 pub fn write_pfm(path: &Path, p: &Pfm) -> Result<()> {
     ensure_parent(path)?;
     let tmp = tmp_name(path);
-    let mut f = std::fs::File::create(&tmp)
-        .with_context(|| format!("cannot write PFM {}", path.display()))?;
+    let mut f = std::fs::File::create(&tmp).with_context(|| format!("cannot write PFM {}", path.display()))?;
     f.write_all(&encode_pfm(p, false))?;
     f.sync_all().ok();
     std::fs::rename(&tmp, path).with_context(|| format!("cannot write PFM {}", path.display()))?;

@@ -35,16 +35,8 @@ pub fn masked_mean(x: &Tensor, mask: &Tensor) -> Tensor {
 pub fn ssim(x: &Tensor, y: &Tensor, window: i64) -> Tensor {
     let (c1, c2) = (0.01f64.powi(2), 0.03f64.powi(2));
     let r = window / 2;
-    let pool = |t: &Tensor| {
-        t.reflection_pad2d([r, r, r, r]).avg_pool2d(
-            [window, window],
-            [1, 1],
-            [0, 0],
-            false,
-            true,
-            None,
-        )
-    };
+    let pool =
+        |t: &Tensor| t.reflection_pad2d([r, r, r, r]).avg_pool2d([window, window], [1, 1], [0, 0], false, true, None);
     let mu_x = pool(x);
     let mu_y = pool(y);
     let sigma_x = pool(&(x * x)) - mu_x.square();
@@ -56,13 +48,7 @@ pub fn ssim(x: &Tensor, y: &Tensor, window: i64) -> Tensor {
 }
 
 /// Appearance matching: alpha (1 - SSIM) / 2 + (1 - alpha) |I - I~|, averaged over in-view pixels.
-pub fn appearance(
-    img: &Tensor,
-    rebuilt: &Tensor,
-    mask: &Tensor,
-    alpha: f64,
-    window: i64,
-) -> Tensor {
+pub fn appearance(img: &Tensor, rebuilt: &Tensor, mask: &Tensor, alpha: f64, window: i64) -> Tensor {
     let s: Tensor = ssim(img, rebuilt, window);
     let dssim = ((s.neg() + 1.0) * 0.5).clamp(0.0, 1.0);
     let per_pixel = dssim * alpha + (img - rebuilt).abs() * (1.0 - alpha);
@@ -109,6 +95,7 @@ pub struct SmnLoss {
 /// L_SMN of Eq. (SMN loss) over the given scales. `sup_l`, `sup_r` [N,C,H,W] in [0, 1] are the images the
 /// appearance term compares (any pair of the same channel count: NIR against fake NIR, VIS against NIR,
 /// ...). They are area-downsampled to each scale; warped pixels out of view are masked out.
+#[allow(clippy::assign_op_pattern)] // Tensor has no `+=` that keeps the graph intact
 pub fn smn_loss(disp: &Disparities, sup_l: &Tensor, sup_r: &Tensor, wt: &SmnWeights) -> SmnLoss {
     let zero = || Tensor::zeros([], (Kind::Float, sup_l.device()));
     let (mut ap, mut ds, mut lr) = (zero(), zero(), zero());
@@ -145,7 +132,6 @@ pub fn aux_loss(
 ) -> Tensor {
     let (warped_r, mask_l) = warp(right, d_l_px, -1.0);
     let (warped_l, mask_r) = warp(left, d_r_px, 1.0);
-    (masked_mean(&(fake_nir_left - warped_r).abs(), &mask_l)
-        + masked_mean(&(fake_vis_right - warped_l).abs(), &mask_r))
+    (masked_mean(&(fake_nir_left - warped_r).abs(), &mask_l) + masked_mean(&(fake_vis_right - warped_l).abs(), &mask_r))
         * alpha_aux
 }

@@ -196,16 +196,10 @@ enum SimCmd {
 }
 
 fn parse_size(s: &str) -> Result<(usize, usize)> {
-    let (w, h) = s
-        .split_once(['x', 'X'])
-        .with_context(|| format!("size {s:?}: expected WxH"))?;
+    let (w, h) = s.split_once(['x', 'X']).with_context(|| format!("size {s:?}: expected WxH"))?;
     Ok((
-        w.trim()
-            .parse()
-            .with_context(|| format!("size {s:?}: bad width"))?,
-        h.trim()
-            .parse()
-            .with_context(|| format!("size {s:?}: bad height"))?,
+        w.trim().parse().with_context(|| format!("size {s:?}: bad width"))?,
+        h.trim().parse().with_context(|| format!("size {s:?}: bad height"))?,
     ))
 }
 
@@ -228,10 +222,7 @@ fn load_config(a: &ConfigArgs, extra: &[String]) -> Result<Config> {
 fn bar(n: u64) -> ProgressBar {
     let b = ProgressBar::new(n);
     b.set_style(
-        ProgressStyle::with_template(
-            "[{elapsed_precise}] {bar:30} {pos}/{len} {per_sec} ETA {eta} {msg}",
-        )
-        .unwrap(),
+        ProgressStyle::with_template("[{elapsed_precise}] {bar:30} {pos}/{len} {per_sec} ETA {eta} {msg}").unwrap(),
     );
     b
 }
@@ -256,9 +247,7 @@ fn write_outputs(
             r.h
         );
     }
-    let d = model
-        .disparity(&l, &r)
-        .with_context(|| format!("pair {} / {}", left.display(), right.display()))?;
+    let d = model.disparity(&l, &r).with_context(|| format!("pair {} / {}", left.display(), right.display()))?;
     io::write_pfm(out, &d)?;
     let range = draw::finite_range(&d.data);
     if let Some(p) = png {
@@ -293,17 +282,7 @@ fn run_cli(cli: Cli) -> Result<()> {
     let threads = device::set_threads(g.threads);
     let dev = || device::parse_device(&g.device);
     match cli.cmd {
-        Cmd::Train {
-            cfg,
-            data,
-            format,
-            out,
-            resume,
-            overwrite,
-            skip_bad,
-            quiet,
-            max_steps,
-        } => {
+        Cmd::Train { cfg, data, format, out, resume, overwrite, skip_bad, quiet, max_steps } => {
             let mut extra = vec![];
             if let Some(d) = &data {
                 extra.push(format!("data.root={:?}", d.display().to_string()));
@@ -322,10 +301,7 @@ fn run_cli(cli: Cli) -> Result<()> {
                     None => r.join("config.toml"),
                 };
                 if !base.exists() {
-                    bail!(
-                        "--resume {}: no config.toml in that folder (is it a run folder?)",
-                        r.display()
-                    );
+                    bail!("--resume {}: no config.toml in that folder (is it a run folder?)", r.display());
                 }
                 let mut sets = cfg.set.clone();
                 sets.extend(extra.clone());
@@ -366,16 +342,7 @@ fn run_cli(cli: Cli) -> Result<()> {
             })?;
             println!("{}", ckpt.display());
         }
-        Cmd::Infer {
-            left,
-            right,
-            output,
-            png,
-            checkpoint,
-            folder,
-            list,
-            out_dir,
-        } => {
+        Cmd::Infer { left, right, output, png, checkpoint, folder, list, out_dir } => {
             let model = infer::Model::load(&checkpoint, dev()?)?;
             tracing::info!("checkpoint {}", model.checkpoint.display());
             if let (Some(l), Some(r)) = (&left, &right) {
@@ -386,8 +353,7 @@ fn run_cli(cli: Cli) -> Result<()> {
                     out.display(),
                     range.0,
                     range.1,
-                    png.map(|p| format!(", picture {}", p.display()))
-                        .unwrap_or_default()
+                    png.map(|p| format!(", picture {}", p.display())).unwrap_or_default()
                 );
             } else if folder.is_some() || list.is_some() {
                 let out_dir = out_dir.context("--folder / --list need --out-dir")?;
@@ -408,22 +374,12 @@ fn run_cli(cli: Cli) -> Result<()> {
                     b.inc(1);
                 }
                 b.finish();
-                println!(
-                    "{} disparity maps written to {}",
-                    entries.len(),
-                    out_dir.display()
-                );
+                println!("{} disparity maps written to {}", entries.len(), out_dir.display());
             } else {
                 bail!("infer needs LEFT RIGHT -o OUT.pfm, or --folder ROOT / --list FILE with --out-dir DIR");
             }
         }
-        Cmd::Eval {
-            checkpoint,
-            data: root,
-            format,
-            collections,
-            json,
-        } => {
+        Cmd::Eval { checkpoint, data: root, format, collections, json } => {
             let model = infer::Model::load(&checkpoint, dev()?)?;
             let name = model.checkpoint.display().to_string();
             let value = match parse_format(&format)? {
@@ -451,15 +407,7 @@ fn run_cli(cli: Cli) -> Result<()> {
                     .with_context(|| format!("cannot write {}", j.display()))?;
             }
         }
-        Cmd::Ablate {
-            cfg,
-            overlays,
-            rows,
-            eval_data,
-            eval_format,
-            out,
-            quiet,
-        } => {
+        Cmd::Ablate { cfg, overlays, rows, eval_data, eval_format, out, quiet } => {
             ablate::ablate(&ablate::AblateOptions {
                 base: cfg.config.clone(),
                 overlays_dir: overlays,
@@ -484,36 +432,22 @@ fn run_cli(cli: Cli) -> Result<()> {
                     Some(p) => data::nir::NirModel::from_json(&p)?,
                     None => data::nir::NirModel::default(),
                 };
-                let n =
-                    simulate::render(&input, &out, &m, |name| tracing::info!("rendered {name}"))?;
+                let n = simulate::render(&input, &out, &m, |name| tracing::info!("rendered {name}"))?;
                 println!("{n} scenes rendered into {}", out.display());
             }
-            SimCmd::Procedural {
-                count,
-                size,
-                seed,
-                out,
-            } => {
+            SimCmd::Procedural { count, size, seed, out } => {
                 let (w, h) = parse_size(&size)?;
                 let b = bar(count as u64);
                 simulate::procedural(count, w, h, seed, &out, |_| b.inc(1))?;
                 b.finish();
-                println!(
-                    "{count} procedural scenes ({w}x{h}, seed {seed}) written to {}",
-                    out.display()
-                );
+                println!("{count} procedural scenes ({w}x{h}, seed {seed}) written to {}", out.display());
             }
         },
         Cmd::Summary { cfg, no_shapes } => {
             let c = load_config(&cfg, &[])?;
             print!("{}", summary::report(&c, !no_shapes));
         }
-        Cmd::Bench {
-            cfg,
-            size,
-            what,
-            iters,
-        } => {
+        Cmd::Bench { cfg, size, what, iters } => {
             let mut extra = vec![];
             if let Some(s) = &size {
                 let (w, h) = parse_size(s)?;
@@ -529,11 +463,7 @@ fn run_cli(cli: Cli) -> Result<()> {
             let v = match what.as_str() {
                 "train" => bench::bench_train(&c, d, g.seed, 2, iters, threads)?,
                 "losses" => {
-                    let (w, h) = size
-                        .as_deref()
-                        .map(parse_size)
-                        .transpose()?
-                        .unwrap_or((512, 384));
+                    let (w, h) = size.as_deref().map(parse_size).transpose()?.unwrap_or((512, 384));
                     bench::bench_losses(d, c.train.batch as i64, w as i64, h as i64, iters, threads)
                 }
                 w => bail!("bench --what {w}: expected train or losses"),

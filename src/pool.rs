@@ -11,10 +11,7 @@ pub struct ImagePool {
 
 impl ImagePool {
     pub fn new(size: usize) -> Self {
-        ImagePool {
-            size,
-            images: Vec::new(),
-        }
+        ImagePool { size, images: Vec::new() }
     }
 
     /// Fakes [N,C,H,W] (detached) in; the batch the discriminator sees out.

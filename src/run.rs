@@ -81,8 +81,7 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
         }
         None
     };
-    std::fs::create_dir_all(run)
-        .with_context(|| format!("cannot create run folder {}", run.display()))?;
+    std::fs::create_dir_all(run).with_context(|| format!("cannot create run folder {}", run.display()))?;
     std::fs::write(run.join("config.toml"), cfg.to_toml())
         .with_context(|| format!("cannot write {}", run.join("config.toml").display()))?;
 
@@ -91,23 +90,13 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
     let mut last_ckpt = None;
     if let Some(p) = &resume_from {
         let st = trainer.restore(p)?;
-        tracing::info!(
-            "resumed {} at step {} (epoch {})",
-            p.display(),
-            st.step,
-            st.epoch
-        );
+        tracing::info!("resumed {} at step {} (epoch {})", p.display(), st.step, st.epoch);
         last_ckpt = Some(p.clone());
     }
     let (total, warmup) = budget(&cfg, src.len());
     let per_epoch = data::loader::batches_per_epoch(src.len(), cfg.train.batch);
     if trainer.step >= total {
-        tracing::info!(
-            "run {} is already complete ({} of {} iterations)",
-            run.display(),
-            trainer.step,
-            total
-        );
+        tracing::info!("run {} is already complete ({} of {} iterations)", run.display(), trainer.step, total);
         return match last_ckpt {
             Some(p) => Ok(p),
             None => trainer.save(run, trainer.step / per_epoch),
@@ -138,17 +127,11 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
         .append(true)
         .open(run.join(METRICS_FILE))
         .with_context(|| format!("cannot open {}", run.join(METRICS_FILE).display()))?;
-    let bar = if opts.quiet {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new(total)
-    };
+    let bar = if opts.quiet { ProgressBar::hidden() } else { ProgressBar::new(total) };
     bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {per_sec} ETA {eta} {msg}",
-        )
-        .unwrap()
-        .progress_chars("=> "),
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {per_sec} ETA {eta} {msg}")
+            .unwrap()
+            .progress_chars("=> "),
     );
     bar.set_position(trainer.step);
     let stop = stop_flag();
@@ -180,21 +163,14 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
             .filter(|(k, _)| ["d", "g", "smn", "aux"].contains(k))
             .map(|(k, v)| format!("{k} {v:.3}"))
             .collect();
-        bar.set_message(format!(
-            "{}{}",
-            if warm { "warm-up " } else { "" },
-            msg.join(" ")
-        ));
-        if done % cfg.train.log_every == 0 || done == total {
+        bar.set_message(format!("{}{}", if warm { "warm-up " } else { "" }, msg.join(" ")));
+        if done.is_multiple_of(cfg.train.log_every) || done == total {
             let secs = window_t.elapsed().as_secs_f64() / window_n.max(1) as f64;
             let wait = (loader.waited - window_wait).as_secs_f64() / window_n.max(1) as f64;
             let mut rec = serde_json::Map::new();
             rec.insert("step".into(), done.into());
             rec.insert("epoch".into(), (step / per_epoch).into());
-            rec.insert(
-                "phase".into(),
-                (if warm { "warmup" } else { "full" }).into(),
-            );
+            rec.insert("phase".into(), (if warm { "warmup" } else { "full" }).into());
             for (k, v) in &rep.losses {
                 rec.insert((*k).into(), serde_json::json!(v));
             }
@@ -208,22 +184,17 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
             window_n = 0;
             window_wait = loader.waited;
         }
-        if cfg.train.sample_every > 0 && (done % cfg.train.sample_every == 0 || done == total) {
+        if cfg.train.sample_every > 0 && (done.is_multiple_of(cfg.train.sample_every) || done == total) {
             let path = run.join("samples").join(format!("step-{done:08}.png"));
-            sample_grid(&trainer, &a, &b)
-                .and_then(|c| c.save(&path))
-                .context("writing sample grid")?;
+            sample_grid(&trainer, &a, &b).and_then(|c| c.save(&path)).context("writing sample grid")?;
         }
         let stopping = stop.load(Ordering::SeqCst);
-        if done % cfg.train.checkpoint_every == 0 || done == total || stopping {
+        if done.is_multiple_of(cfg.train.checkpoint_every) || done == total || stopping {
             last_ckpt = Some(trainer.save(run, done / per_epoch)?);
         }
         if stopping {
             bar.abandon_with_message("interrupted");
-            tracing::warn!(
-                "stopped at step {done}; resume with --resume {}",
-                run.display()
-            );
+            tracing::warn!("stopped at step {done}; resume with --resume {}", run.display());
             break;
         }
     }
@@ -232,11 +203,7 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
     if skipped > 0 {
         tracing::warn!("skipped {skipped} unreadable samples (--skip-bad)");
     }
-    if last_ckpt.is_none()
-        || last_ckpt
-            .as_ref()
-            .is_some_and(|p| !p.ends_with(format!("step-{:08}", trainer.step)))
-    {
+    if last_ckpt.is_none() || last_ckpt.as_ref().is_some_and(|p| !p.ends_with(format!("step-{:08}", trainer.step))) {
         last_ckpt = Some(trainer.save(run, trainer.step / per_epoch)?);
     }
     if let Err(e) = plot_metrics(run) {
@@ -282,10 +249,7 @@ pub fn sample_grid(trainer: &Trainer, a: &Tensor, b: &Tensor) -> Result<draw::Ca
         rows.push(row);
     }
     let title = format!("DISP {:.1}-{:.1} PX", range.0, range.1);
-    Ok(draw::image_grid(
-        &["LEFT VIS", "FAKE NIR", "RIGHT NIR", "FAKE VIS", &title],
-        &rows,
-    ))
+    Ok(draw::image_grid(&["LEFT VIS", "FAKE NIR", "RIGHT NIR", "FAKE VIS", &title], &rows))
 }
 
 /// Draws `loss_curves.png` from the run's `metrics.jsonl`.
@@ -300,8 +264,7 @@ pub fn plot_metrics(run: &Path) -> Result<PathBuf> {
         let step = v["step"].as_f64().unwrap_or(0.0);
         if let Some(obj) = v.as_object() {
             for (k, val) in obj {
-                if ["step", "epoch", "phase", "lr", "steps_s", "data_wait_s"].contains(&k.as_str())
-                {
+                if ["step", "epoch", "phase", "lr", "steps_s", "data_wait_s", "sec_per_step"].contains(&k.as_str()) {
                     continue;
                 }
                 if let Some(x) = val.as_f64() {
@@ -313,10 +276,8 @@ pub fn plot_metrics(run: &Path) -> Result<PathBuf> {
             }
         }
     }
-    let list: Vec<(String, Vec<(f64, f64)>)> = names
-        .iter()
-        .map(|n| (n.clone(), series.remove(n).unwrap_or_default()))
-        .collect();
+    let list: Vec<(String, Vec<(f64, f64)>)> =
+        names.iter().map(|n| (n.clone(), series.remove(n).unwrap_or_default())).collect();
     let path = run.join("loss_curves.png");
     draw::plot_curves(&list).save(&path)?;
     Ok(path)

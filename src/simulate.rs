@@ -10,18 +10,12 @@ use anyhow::{Context, Result};
 use std::path::Path;
 
 /// Renders every scene of the folder layout under `input` into `out`; returns the scene count.
-pub fn render(
-    input: &Path,
-    out: &Path,
-    model: &NirModel,
-    mut progress: impl FnMut(&str),
-) -> Result<usize> {
+pub fn render(input: &Path, out: &Path, model: &NirModel, mut progress: impl FnMut(&str)) -> Result<usize> {
     let src = FolderSource::open(input)?;
     for i in 0..src.len() {
         let p = src.load(i)?;
         let dir = out.join(&p.name);
-        std::fs::create_dir_all(&dir)
-            .with_context(|| format!("cannot create {}", dir.display()))?;
+        std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
         write_png(&dir.join("left.png"), &p.left.to_rgb())?;
         write_png(&dir.join("right.png"), &model.render(&p.right))?;
         if let Some(d) = &p.disp {

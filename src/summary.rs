@@ -14,11 +14,7 @@ pub struct Counts {
 pub fn counts(nets: &Networks) -> Counts {
     let mut rows = vec![];
     if let Some(stn) = &nets.stn {
-        let names: &[&str] = if stn.is_fcycle() {
-            &["f", "g_a", "g_b"]
-        } else {
-            &["g_ab", "g_ba"]
-        };
+        let names: &[&str] = if stn.is_fcycle() { &["f", "g_a", "g_b"] } else { &["g_ab", "g_ba"] };
         for n in names {
             rows.push((n.to_string(), count_params(&nets.stn_vs, n)));
         }
@@ -36,27 +32,14 @@ pub fn report(cfg: &Config, shapes: bool) -> String {
     let c = counts(&nets);
     let mut s = String::new();
     let (w, h) = cfg.input_size();
-    let _ = writeln!(
-        s,
-        "translator {:?}, SMN input {:?}, input {w}x{h}",
-        cfg.model.translator, cfg.model.smn_input
-    );
+    let _ = writeln!(s, "translator {:?}, SMN input {:?}, input {w}x{h}", cfg.model.translator, cfg.model.smn_input);
     let _ = writeln!(s, "{:<8} {:>14}", "network", "parameters");
     for (n, p) in &c.rows {
         let _ = writeln!(s, "{n:<8} {p:>14}");
     }
-    let stn: i64 = c
-        .rows
-        .iter()
-        .filter(|r| ["f", "g_a", "g_b", "g_ab", "g_ba"].contains(&r.0.as_str()))
-        .map(|r| r.1)
-        .sum();
-    let disc: i64 = c
-        .rows
-        .iter()
-        .filter(|r| r.0.starts_with("d_"))
-        .map(|r| r.1)
-        .sum();
+    let stn: i64 =
+        c.rows.iter().filter(|r| ["f", "g_a", "g_b", "g_ab", "g_ba"].contains(&r.0.as_str())).map(|r| r.1).sum();
+    let disc: i64 = c.rows.iter().filter(|r| r.0.starts_with("d_")).map(|r| r.1).sum();
     let _ = writeln!(s, "{:<8} {:>14}", "STN", stn);
     let _ = writeln!(s, "{:<8} {:>14}", "D", disc);
     let _ = writeln!(s, "{:<8} {:>14}", "total", c.total);
@@ -69,11 +52,7 @@ pub fn report(cfg: &Config, shapes: bool) -> String {
                     let _ = writeln!(s, "D output (patch scores) {:?}", d.forward(&x).size());
                 }
             }
-            let c_in = if cfg.model.smn_input == crate::config::SmnInput::Concat {
-                6
-            } else {
-                3
-            };
+            let c_in = if cfg.model.smn_input == crate::config::SmnInput::Concat { 6 } else { 3 };
             let half = Tensor::zeros([1, c_in, h, w], (Kind::Float, Device::Cpu));
             let d = nets.smn.forward(&DispNet::prepare_input(&half, &half));
             for (i, t) in d.scales.iter().enumerate() {

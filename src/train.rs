@@ -4,6 +4,7 @@
 //!   2. F, G_A, G_B on L_G = lambda_c L_cyc + lambda_r L_rec + lambda_a L_adv, discriminators frozen;
 //!   3. the SMN on L_SMN, its inputs and supervision the STN's outputs, detached (STN frozen);
 //!   4. F, G_A, G_B on the auxiliary loss, the SMN's disparity detached (SMN frozen).
+//!
 //! Warm-up iterations run steps 1-2 only. The STN's inputs are flipped horizontally with probability
 //! flip_prob (each image on its own); the SMN's never (a flip breaks the stereo geometry).
 //! This is the only module that freezes, detaches and steps optimisers.
@@ -85,9 +86,7 @@ fn random_flip(x: &Tensor, p: f64, rng: &mut Rng) -> Tensor {
     if !flags.iter().any(|f| *f) {
         return x.shallow_clone();
     }
-    let mask = Tensor::from_slice(&flags)
-        .to_device(x.device())
-        .view([n, 1, 1, 1]);
+    let mask = Tensor::from_slice(&flags).to_device(x.device()).view([n, 1, 1, 1]);
     x.flip([3]).where_self(&mask, x)
 }
 
@@ -106,15 +105,8 @@ impl Trainer {
         let has_stn = nets.stn.is_some();
         let opt_d = has_stn.then(|| Adam::new("d", &nets.disc_vs, t.lr, gan, t.adam_eps));
         let opt_g = has_stn.then(|| Adam::new("g", &nets.stn_vs, t.lr, gan, t.adam_eps));
-        let opt_aux = (has_stn && cfg.loss.aux)
-            .then(|| Adam::new("aux", &nets.stn_vs, t.lr, gan, t.adam_eps));
-        let opt_s = Adam::new(
-            "s",
-            &nets.smn_vs,
-            t.lr,
-            (t.smn_beta1, t.smn_beta2),
-            t.adam_eps,
-        );
+        let opt_aux = (has_stn && cfg.loss.aux).then(|| Adam::new("aux", &nets.stn_vs, t.lr, gan, t.adam_eps));
+        let opt_s = Adam::new("s", &nets.smn_vs, t.lr, (t.smn_beta1, t.smn_beta2), t.adam_eps);
         Trainer {
             cfg: cfg.clone(),
             device,
@@ -272,7 +264,7 @@ impl Trainer {
         if let Some((rec_a, rec_b)) = &out.rec {
             let rec = losses::l1(rec_a, &pass.a_in) + losses::l1(rec_b, &pass.b_in);
             rep.losses.push(("g_rec", value(&rec)));
-            loss = loss + rec * l.lambda_r;
+            loss = &loss + rec * l.lambda_r;
         }
         let v = value(&loss);
         rep.losses.extend([("g_adv", value(&adv)), ("g_cyc", value(&cyc)), ("g", v)]);
@@ -308,7 +300,12 @@ impl Trainer {
         check_finite("smn", v, self.step)?;
         sl.total.backward();
         self.opt_s.step();
-        rep.losses.extend([("smn", v), ("smn_ap", value(&sl.ap)), ("smn_ds", value(&sl.ds)), ("smn_lr", value(&sl.lr))]);
+        rep.losses.extend([
+            ("smn", v),
+            ("smn_ap", value(&sl.ap)),
+            ("smn_ds", value(&sl.ds)),
+            ("smn_lr", value(&sl.lr)),
+        ]);
         Ok(SmnPass { disp, fake_nir_l, fake_vis_r })
     }
 
@@ -333,13 +330,7 @@ impl Trainer {
     }
 
     /// The images the SMN's appearance term compares, in [0, 1] (config `loss.supervision`).
-    fn supervision(
-        &self,
-        a: &Tensor,
-        b: &Tensor,
-        fb: Option<&Tensor>,
-        fa: Option<&Tensor>,
-    ) -> (Tensor, Tensor) {
+    fn supervision(&self, a: &Tensor, b: &Tensor, fb: Option<&Tensor>, fa: Option<&Tensor>) -> (Tensor, Tensor) {
         let fb = || fb.expect("supervision needs the STN").detach();
         let fa = || fa.expect("supervision needs the STN").detach();
         let (l, r) = match self.cfg.loss.supervision {
@@ -358,14 +349,8 @@ impl Trainer {
 
     pub fn state(&self, epoch: u64) -> TrainState {
         let mut steps = HashMap::new();
-        for o in [
-            self.opt_d.as_ref(),
-            self.opt_g.as_ref(),
-            Some(&self.opt_s),
-            self.opt_aux.as_ref(),
-        ]
-        .into_iter()
-        .flatten()
+        for o in
+            [self.opt_d.as_ref(), self.opt_g.as_ref(), Some(&self.opt_s), self.opt_aux.as_ref()].into_iter().flatten()
         {
             steps.insert(o.name.clone(), o.t);
         }
@@ -383,14 +368,8 @@ impl Trainer {
 
     pub fn save(&self, run: &Path, epoch: u64) -> Result<std::path::PathBuf> {
         let mut optim = vec![];
-        for o in [
-            self.opt_d.as_ref(),
-            self.opt_g.as_ref(),
-            Some(&self.opt_s),
-            self.opt_aux.as_ref(),
-        ]
-        .into_iter()
-        .flatten()
+        for o in
+            [self.opt_d.as_ref(), self.opt_g.as_ref(), Some(&self.opt_s), self.opt_aux.as_ref()].into_iter().flatten()
         {
             optim.extend(o.state());
         }
@@ -401,12 +380,7 @@ impl Trainer {
             }
         }
         let state = self.state(epoch);
-        let extra = checkpoint::Extra {
-            state: &state,
-            config: &self.cfg,
-            optim,
-            pool,
-        };
+        let extra = checkpoint::Extra { state: &state, config: &self.cfg, optim, pool };
         checkpoint::save(run, &self.nets, &extra, self.cfg.train.keep_checkpoints)
     }
 
@@ -417,21 +391,14 @@ impl Trainer {
         let optim = checkpoint::read_tensors(&ckpt.join(checkpoint::OPTIM_FILE))?;
         for o in self.optimisers() {
             let t = *state.optim_steps.get(&o.name).unwrap_or(&0);
-            o.load_state(&optim, t)
-                .map_err(|e| e.context(format!("checkpoint {}", ckpt.display())))?;
+            o.load_state(&optim, t).map_err(|e| e.context(format!("checkpoint {}", ckpt.display())))?;
         }
         let pools = checkpoint::read_tensors(&ckpt.join(checkpoint::POOL_FILE))?;
         let device = self.device;
         for (name, pool) in [("a", &mut self.pool_a), ("b", &mut self.pool_b)] {
-            let mut keys: Vec<&String> = pools
-                .keys()
-                .filter(|k| k.starts_with(&format!("pool_{name}.")))
-                .collect();
+            let mut keys: Vec<&String> = pools.keys().filter(|k| k.starts_with(&format!("pool_{name}."))).collect();
             keys.sort();
-            pool.images = keys
-                .into_iter()
-                .map(|k| pools[k].to_device(device))
-                .collect();
+            pool.images = keys.into_iter().map(|k| pools[k].to_device(device)).collect();
         }
         self.rng.state = state.rng_state;
         self.step = state.step;
@@ -443,10 +410,9 @@ impl Trainer {
 pub fn predict(nets: &Networks, cfg: &Config, a: &Tensor, b: &Tensor) -> Disparities {
     tch::no_grad(|| {
         let x = match (cfg.model.smn_input, nets.stn.as_ref()) {
-            (SmnInput::Concat, Some(stn)) => DispNet::prepare_input(
-                &Tensor::cat(&[a, &stn.to_b(a)], 1),
-                &Tensor::cat(&[&stn.to_a(b), b], 1),
-            ),
+            (SmnInput::Concat, Some(stn)) => {
+                DispNet::prepare_input(&Tensor::cat(&[a, &stn.to_b(a)], 1), &Tensor::cat(&[&stn.to_a(b), b], 1))
+            }
             _ => DispNet::prepare_input(a, b),
         };
         nets.smn.forward(&x)
@@ -457,29 +423,15 @@ pub fn predict(nets: &Networks, cfg: &Config, a: &Tensor, b: &Tensor) -> Dispari
 pub fn budget(cfg: &Config, len: usize) -> (u64, u64) {
     let t = &cfg.train;
     if t.iterations > 0 {
-        let warm = if cfg.model.translator == Translator::None {
-            0
-        } else {
-            t.warmup_iterations
-        };
+        let warm = if cfg.model.translator == Translator::None { 0 } else { t.warmup_iterations };
         return (t.iterations, warm);
     }
     let per_epoch = crate::data::loader::batches_per_epoch(len, t.batch);
-    let warm_epochs = if cfg.model.translator == Translator::None {
-        0
-    } else {
-        t.warmup_epochs as u64
-    };
-    (
-        (warm_epochs + t.epochs as u64) * per_epoch,
-        warm_epochs * per_epoch,
-    )
+    let warm_epochs = if cfg.model.translator == Translator::None { 0 } else { t.warmup_epochs as u64 };
+    ((warm_epochs + t.epochs as u64) * per_epoch, warm_epochs * per_epoch)
 }
 
 /// Disparity in pixels of a `w`-wide image from the finest prediction (fraction of width), [N,1,h,w].
 pub fn finest_pixels(disp: &Disparities, h: i64, w: i64) -> Tensor {
-    disp.left(0)
-        .upsample_bilinear2d([h, w], false, None, None)
-        .to_kind(Kind::Float)
-        * w as f64
+    disp.left(0).upsample_bilinear2d([h, w], false, None, None).to_kind(Kind::Float) * w as f64
 }

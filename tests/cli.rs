@@ -45,7 +45,15 @@ fn config_errors_name_the_key_without_a_panic() {
     let o = xstereo(&["--device", "tpu", "summary"]);
     // summary builds on the CPU; a bad device is reported by commands that use one.
     let _ = o;
-    let o = xstereo(&["train", "--config", concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny.toml"), "--device", "tpu", "--out", "/tmp/xstereo-cli-test-never"]);
+    let o = xstereo(&[
+        "train",
+        "--config",
+        concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny.toml"),
+        "--device",
+        "tpu",
+        "--out",
+        "/tmp/xstereo-cli-test-never",
+    ]);
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && e.contains("tpu"), "{e}");
 }
@@ -54,7 +62,18 @@ fn config_errors_name_the_key_without_a_panic() {
 fn simulate_procedural_writes_the_folder_layout() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("proc");
-    let o = xstereo(&["simulate", "procedural", "--count", "2", "--size", "96x64", "--seed", "3", "--out", out.to_str().unwrap()]);
+    let o = xstereo(&[
+        "simulate",
+        "procedural",
+        "--count",
+        "2",
+        "--size",
+        "96x64",
+        "--seed",
+        "3",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     for s in ["proc_3_00000", "proc_3_00001"] {
         for f in ["left.png", "right.png", "disp.pfm", "meta.json"] {

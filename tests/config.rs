@@ -25,7 +25,8 @@ fn defaults_are_the_papers_values() {
 #[test]
 fn every_preset_parses_and_paper_toml_equals_the_defaults_but_data() {
     for name in ["paper", "cpu-small", "tiny"] {
-        let c = Config::load(Some(&repo().join(format!("configs/{name}.toml"))), NONE, &[]).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+        let c = Config::load(Some(&repo().join(format!("configs/{name}.toml"))), NONE, &[])
+            .unwrap_or_else(|e| panic!("{name}: {e:#}"));
         c.validate().unwrap();
     }
     let paper = Config::load(Some(&repo().join("configs/paper.toml")), NONE, &[]).unwrap();
@@ -42,7 +43,8 @@ fn every_ablation_overlay_parses_over_every_preset() {
     for e in std::fs::read_dir(&dir).unwrap() {
         let p = e.unwrap().path();
         for preset in ["paper", "cpu-small", "tiny"] {
-            Config::load(Some(&repo().join(format!("configs/{preset}.toml"))), &[&p], &[]).unwrap_or_else(|e| panic!("{}: {e:#}", p.display()));
+            Config::load(Some(&repo().join(format!("configs/{preset}.toml"))), &[&p], &[])
+                .unwrap_or_else(|e| panic!("{}: {e:#}", p.display()));
         }
         n += 1;
     }
@@ -109,7 +111,8 @@ fn overlays_and_sets_merge_in_order() {
 
 #[test]
 fn set_values_parse_as_toml_or_bare_strings() {
-    let c = Config::load(None, NONE, &["data.root=/x/y".into(), "loss.aux=false".into(), "data.format=folder".into()]).unwrap();
+    let c = Config::load(None, NONE, &["data.root=/x/y".into(), "loss.aux=false".into(), "data.format=folder".into()])
+        .unwrap();
     assert_eq!(c.data.root, "/x/y");
     assert!(!c.loss.aux);
     let e = format!("{:#}", Config::load(None, NONE, &["novalue".into()]).unwrap_err());

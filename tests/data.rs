@@ -32,7 +32,11 @@ pub fn write_pitts_tree(root: &Path) {
             write_png(&d.join("NIRResize").join(format!("{k}_NIRResize.png")), &solid(1, 58, 43, 0.3)).unwrap();
             if col == "20170222_0951" {
                 std::fs::create_dir_all(d.join("Keypoint")).unwrap();
-                std::fs::write(d.join("Keypoint").join(format!("{k}_Keypoint.txt")), "0.5 0.5 0.05 0\n0.1 0.9 0.02 4\n").unwrap();
+                std::fs::write(
+                    d.join("Keypoint").join(format!("{k}_Keypoint.txt")),
+                    "0.5 0.5 0.05 0\n0.1 0.9 0.02 4\n",
+                )
+                .unwrap();
             }
         }
     }
@@ -115,7 +119,9 @@ fn skip_bad_skips_unreadable_samples_and_counts_them() {
     let src = FolderSource::open(dir.path()).unwrap();
     let prep = Prepare { size: (64, 64), crop: None };
     let skipped = AtomicUsize::new(0);
-    let err = (0..6).find_map(|b| load_batch(&src, &prep, 3, 1, b, false, &skipped).err()).expect("a batch holds the bad sample");
+    let err = (0..6)
+        .find_map(|b| load_batch(&src, &prep, 3, 1, b, false, &skipped).err())
+        .expect("a batch holds the bad sample");
     assert!(format!("{err:#}").contains("s1"), "{err:#}");
     let b = load_batch(&src, &prep, 3, 1, 0, true, &skipped).unwrap();
     assert_eq!(b.n, 3);
@@ -124,7 +130,9 @@ fn skip_bad_skips_unreadable_samples_and_counts_them() {
 
 #[test]
 fn folder_layout_on_the_shared_data_with_16_bit_and_grey_images() {
-    let Some(root) = common::shared_data("cross_spectral") else { return };
+    let Some(root) = common::shared_data("cross_spectral") else {
+        return;
+    };
     let src = FolderSource::open(&root).unwrap();
     assert!(src.len() >= 3);
     for i in 0..src.len() {
@@ -157,7 +165,10 @@ fn nir_model_matches_the_shared_json_and_known_pixels() {
     assert!((m.apply(0.0, 1.0, 0.0) - (c[0] + c[2] + c[5] + c[11]).clamp(0.0, 1.0)).abs() < 1e-12);
     // Mid grey (0.5, 0.5, 0.5), written out term by term.
     let h = 0.5f64;
-    let want = c[0] + (c[1] + c[2] + c[3]) * h + (c[4..10].iter().sum::<f64>()) * h * h + (c[10..20].iter().sum::<f64>()) * h * h * h;
+    let want = c[0]
+        + (c[1] + c[2] + c[3]) * h
+        + (c[4..10].iter().sum::<f64>()) * h * h
+        + (c[10..20].iter().sum::<f64>()) * h * h * h;
     assert!((m.apply(0.5, 0.5, 0.5) - want.clamp(0.0, 1.0)).abs() < 1e-12);
     if let Some(p) = common::shared_data("nir_poly3.json") {
         assert_eq!(NirModel::from_json(&p).unwrap(), m, "the carried coefficients are the shared file's");
@@ -175,12 +186,16 @@ fn simulate_render_keeps_the_ground_truth_exact() {
     }
     write_png(&s.join("left.png"), &left).unwrap();
     write_png(&s.join("right.png"), &left).unwrap();
-    let gt = xstereo::io::Pfm::grey(6, 4, (0..24).map(|i| if i == 5 { f32::INFINITY } else { i as f32 * 0.25 }).collect());
+    let gt =
+        xstereo::io::Pfm::grey(6, 4, (0..24).map(|i| if i == 5 { f32::INFINITY } else { i as f32 * 0.25 }).collect());
     xstereo::io::write_pfm(&s.join("disp.pfm"), &gt).unwrap();
     let out = dir.path().join("out");
     let n = xstereo::simulate::render(&input, &out, &NirModel::default(), |_| {}).unwrap();
     assert_eq!(n, 1);
-    assert_eq!(read_pfm(&out.join("scene/disp.pfm")).unwrap().data.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), gt.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+    assert_eq!(
+        read_pfm(&out.join("scene/disp.pfm")).unwrap().data.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+        gt.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+    );
     let r = read_image(&out.join("scene/right.png")).unwrap();
     assert_eq!(r.c, 1, "the rendering is a 1-channel NIR image");
     let src = read_image(&s.join("right.png")).unwrap();
@@ -215,12 +230,14 @@ fn procedural_ground_truth_passes_the_warp_check() {
             // Apart from occlusions, the rebuilt view matches closely.
             let (rec, m) = warp(&r, &d, -1.0);
             let close = (rec - &l).abs().lt(0.08).to_kind(Kind::Float) * &m;
-            let frac = close.sum(Kind::Float).double_value(&[]) / (m.sum(Kind::Float).double_value(&[]) * left.c as f64);
+            let frac =
+                close.sum(Kind::Float).double_value(&[]) / (m.sum(Kind::Float).double_value(&[]) * left.c as f64);
             assert!(frac > 0.75, "scene {i} {what}: only {frac} of in-view pixels rebuilt within 0.08");
         }
         // And the two spectra really differ: NIR is not a grey version of VIS.
         let grey = v.left_vis.to_grey();
-        let diff: f32 = grey.data.iter().zip(&v.left_nir.data).map(|(a, b)| (a - b).abs()).sum::<f32>() / grey.data.len() as f32;
+        let diff: f32 =
+            grey.data.iter().zip(&v.left_nir.data).map(|(a, b)| (a - b).abs()).sum::<f32>() / grey.data.len() as f32;
         assert!(diff > 0.05, "scene {i}: NIR too close to grey VIS ({diff})");
     }
 }

@@ -36,7 +36,10 @@ fn pfm_round_trips_with_one_and_three_channels_and_inf() {
     let grey = Pfm::grey(3, 2, vec![0.5, f32::INFINITY, -2.0, 7.25, 1e-9, 3.0]);
     write_pfm(&dir.path().join("g.pfm"), &grey).unwrap();
     let back = read_pfm(&dir.path().join("g.pfm")).unwrap();
-    assert_eq!(back.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), grey.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+    assert_eq!(
+        back.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+        grey.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+    );
     let colour = Pfm { w: 2, h: 1, channels: 3, data: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0] };
     let bytes = encode_pfm(&colour, false);
     assert!(bytes.starts_with(b"PF\n2 1\n"));
@@ -104,7 +107,9 @@ fn per_material_rmse_and_mean_on_a_tree_with_known_predictions() {
     let col = "20170223_1639";
     std::fs::write(root.join(format!("lists/{col}.txt")), format!("{col} a 1 1 1 1\n{col} b 1 1 1 1\n")).unwrap();
     let (w, h) = (100usize, 50usize);
-    for (key, kps) in [("a", "0.5 0.5 0.02 0\n0.2 0.4 0.05 1\n"), ("b", "0.7 0.2 0.01 0\n0.3 0.8 0.08 6\n0.31 0.8 0.06 6\n")] {
+    for (key, kps) in
+        [("a", "0.5 0.5 0.02 0\n0.2 0.4 0.05 1\n"), ("b", "0.7 0.2 0.01 0\n0.3 0.8 0.08 6\n0.31 0.8 0.06 6\n")]
+    {
         let d = root.join("data").join(col);
         write_png(&d.join(format!("RGBResize/{key}_RGBResize.png")), &Image::new(3, h, w)).unwrap();
         write_png(&d.join(format!("NIRResize/{key}_NIRResize.png")), &Image::new(1, h, w)).unwrap();
@@ -113,7 +118,9 @@ fn per_material_rmse_and_mean_on_a_tree_with_known_predictions() {
     }
     let src = PittsSource::open(root, None, true).unwrap();
     // Known predictions: pair a is 3 px everywhere, pair b is -1 px (counted as max(0, d) = 0).
-    let r = eval_pitts(&src, |p| Ok(Pfm::grey(w, h, vec![if p.name.ends_with("/a") { 3.0 } else { -1.0 }; w * h])), || {}).unwrap();
+    let r =
+        eval_pitts(&src, |p| Ok(Pfm::grey(w, h, vec![if p.name.ends_with("/a") { 3.0 } else { -1.0 }; w * h])), || {})
+            .unwrap();
     // Ground truth in px = d * width (100): a: Common 2, Light 5; b: Common 1, Clothing 8 and 6.
     // Common: errors (3-2)=1 and (0-1)=-1 -> RMSE 1. Light: (3-5) -> 2. Clothing: 8 and 6 -> sqrt(50).
     let get = |n: &str| r.classes.iter().find(|c| c.0 == n).unwrap().clone();
@@ -139,7 +146,10 @@ fn infer_from_a_tiny_checkpoint_writes_a_pfm_of_the_input_size() {
     let left = xstereo::data::procedural::scene(1, 0, 150, 70);
     let d1 = model.disparity(&left.left, &left.right).unwrap();
     assert_eq!((d1.w, d1.h, d1.data.len()), (150, 70, 150 * 70));
-    assert!(d1.data.iter().all(|v| v.is_finite() && *v >= 0.0 && *v <= 150.0), "pixels of the input, within [0, width]");
+    assert!(
+        d1.data.iter().all(|v| v.is_finite() && *v >= 0.0 && *v <= 150.0),
+        "pixels of the input, within [0, width]"
+    );
     let d3 = model.disparity(&left.left, &left.right.to_rgb()).unwrap();
     assert_eq!(d1.data, d3.data, "a 1-channel NIR is replicated to 3 channels");
     // Through files, as the command line does.
@@ -150,7 +160,19 @@ fn infer_from_a_tiny_checkpoint_writes_a_pfm_of_the_input_size() {
     let out = dir.path().join("d.pfm");
     let bin = env!("CARGO_BIN_EXE_xstereo");
     let o = std::process::Command::new(bin)
-        .args(["infer", l.to_str().unwrap(), r.to_str().unwrap(), "-o", out.to_str().unwrap(), "--png", dir.path().join("d.png").to_str().unwrap(), "--checkpoint", run.to_str().unwrap(), "--device", "cpu"])
+        .args([
+            "infer",
+            l.to_str().unwrap(),
+            r.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+            "--png",
+            dir.path().join("d.png").to_str().unwrap(),
+            "--checkpoint",
+            run.to_str().unwrap(),
+            "--device",
+            "cpu",
+        ])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

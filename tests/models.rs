@@ -66,7 +66,13 @@ fn paper_preset_parameter_counts_match_the_layer_tables() {
         + conv(512, 1024, 3)
         + conv(1024, 1024, 3);
     let level = |prev: i64, up: i64, skip: i64| conv(prev, up, 4) + conv(up + 2 + skip, up, 3) + conv(up, 2, 3);
-    let smn = enc + conv(1024, 2, 3) + level(1024, 512, 512) + level(512, 256, 512) + level(256, 128, 256) + level(128, 64, 128) + level(64, 32, 64);
+    let smn = enc
+        + conv(1024, 2, 3)
+        + level(1024, 512, 512)
+        + level(512, 256, 512)
+        + level(256, 128, 256)
+        + level(128, 64, 128)
+        + level(64, 32, 64);
     assert_eq!(smn, 42_368_268);
     assert_eq!(count_params(&nets.stn_vs, "f"), f);
     assert_eq!(count_params(&nets.stn_vs, "g_a"), g);
@@ -75,12 +81,24 @@ fn paper_preset_parameter_counts_match_the_layer_tables() {
     assert_eq!(count_params(&nets.disc_vs, "d_b"), d);
     assert_eq!(count_params(&nets.smn_vs, "smn"), smn);
     // Plain CycleGAN generator: c7s1-64, d128, d256, 9 residual blocks, u128, u64, c7s1-3.
-    let cyc = Networks::new(&Config::load(None, &[] as &[&std::path::Path], &["model.translator=\"cyclegan\"".into()]).unwrap(), Device::Cpu);
-    let full = conv(3, 64, 7) + conv(64, 128, 3) + conv(128, 256, 3) + 9 * res + conv(256, 128, 3) + conv(128, 64, 3) + conv(64, 3, 7);
+    let cyc = Networks::new(
+        &Config::load(None, &[] as &[&std::path::Path], &["model.translator=\"cyclegan\"".into()]).unwrap(),
+        Device::Cpu,
+    );
+    let full = conv(3, 64, 7)
+        + conv(64, 128, 3)
+        + conv(128, 256, 3)
+        + 9 * res
+        + conv(256, 128, 3)
+        + conv(128, 64, 3)
+        + conv(64, 3, 7);
     assert_eq!(count_params(&cyc.stn_vs, "g_ab"), full);
     assert_eq!(count_params(&cyc.stn_vs, "g_ba"), full);
     // The `ori` SMN differs only in conv1's input channels (6 instead of 12).
-    let ori = Networks::new(&Config::load(None, &[] as &[&std::path::Path], &["model.smn_input=\"ori\"".into()]).unwrap(), Device::Cpu);
+    let ori = Networks::new(
+        &Config::load(None, &[] as &[&std::path::Path], &["model.smn_input=\"ori\"".into()]).unwrap(),
+        Device::Cpu,
+    );
     assert_eq!(count_params(&ori.smn_vs, "smn"), smn - 6 * 64 * 49);
 }
 

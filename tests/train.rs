@@ -98,7 +98,12 @@ fn every_ablation_row_trains() {
     let dir = common::repo().join("configs/ablations");
     let (a, b) = batch();
     for row in ["only_smn", "stn_smn", "stnf_smn", "stnf_smn_aux_ori", "stnf_smn_aux"] {
-        let cfg = xstereo::config::Config::load(Some(&common::repo().join("configs/tiny.toml")), &[dir.join(format!("{row}.toml"))], &[]).unwrap();
+        let cfg = xstereo::config::Config::load(
+            Some(&common::repo().join("configs/tiny.toml")),
+            &[dir.join(format!("{row}.toml"))],
+            &[],
+        )
+        .unwrap();
         let mut t = Trainer::new(&cfg, Device::Cpu, 3);
         let s = snap(&t.nets);
         let rep = t.train_step(&a, &b, false).unwrap();
@@ -120,14 +125,21 @@ fn constant_disparity_pair(n: i64, w: i64, h: i64, d: f64, phase: f64) -> (Tenso
     let xs = Tensor::arange(w, opts).view([1, 1, 1, w]).expand([n, 3, h, w], false);
     let ys = Tensor::arange(h, opts).view([1, 1, h, 1]).expand([n, 3, h, w], false);
     let c = Tensor::from_slice(&[0.31f32, 0.53, 0.77]).view([1, 3, 1, 1]);
-    let tex = |x: &Tensor| ((x * &c + phase).sin() * ((&ys * 0.21 + phase).cos() + (x * 0.11 + &ys * 0.17).sin()) * 0.3);
+    let tex = |x: &Tensor| (x * &c + phase).sin() * ((&ys * 0.21 + phase).cos() + (x * 0.11 + &ys * 0.17).sin()) * 0.3;
     (tex(&xs.shallow_clone()), tex(&(xs + d)))
 }
 
 #[test]
 fn the_smn_alone_learns_a_known_constant_disparity() {
     // Only SMN (no translator), same-spectrum input: a 64x64 textured pair shifted by 4 px.
-    let cfg = tiny_with(&["model.translator=\"none\"", "model.smn_input=\"ori\"", "loss.aux=false", "loss.supervision=\"cross\"", "model.smn_width=0.125", "train.lr=0.001"]);
+    let cfg = tiny_with(&[
+        "model.translator=\"none\"",
+        "model.smn_input=\"ori\"",
+        "loss.aux=false",
+        "loss.supervision=\"cross\"",
+        "model.smn_width=0.125",
+        "train.lr=0.001",
+    ]);
     let mut t = Trainer::new(&cfg, Device::Cpu, 4);
     let d_true = 4.0;
     let err = |t: &Trainer| {
@@ -169,8 +181,10 @@ fn n_steps_equal_half_plus_resume_plus_half() {
     assert!(end.ends_with("step-00000006"));
     let a = checkpoint::resolve(&one).unwrap();
     for g in ["stn", "disc", "smn", "optim"] {
-        let ta: HashMap<String, Tensor> = Tensor::read_safetensors(a.join(format!("{g}.safetensors"))).unwrap().into_iter().collect();
-        let tb: HashMap<String, Tensor> = Tensor::read_safetensors(end.join(format!("{g}.safetensors"))).unwrap().into_iter().collect();
+        let ta: HashMap<String, Tensor> =
+            Tensor::read_safetensors(a.join(format!("{g}.safetensors"))).unwrap().into_iter().collect();
+        let tb: HashMap<String, Tensor> =
+            Tensor::read_safetensors(end.join(format!("{g}.safetensors"))).unwrap().into_iter().collect();
         assert_eq!(ta.len(), tb.len());
         for (k, v) in &ta {
             let d = max_abs_diff(v, &tb[k]);
@@ -236,7 +250,13 @@ fn a_checkpoint_from_another_architecture_is_refused_with_tensor_names() {
     assert!(e.contains("shape mismatch") && e.contains("smn.conv1.weight"), "{e}");
     let cyc = Networks::new(&tiny_with(&["model.translator=\"cyclegan\""]), Device::Cpu);
     let e = format!("{:#}", checkpoint::load_networks(&cyc, &ck).unwrap_err());
-    assert!(e.contains("missing from the file") && e.contains("g_ab.") && e.contains("not in the network") && e.contains("f."), "{e}");
+    assert!(
+        e.contains("missing from the file")
+            && e.contains("g_ab.")
+            && e.contains("not in the network")
+            && e.contains("f."),
+        "{e}"
+    );
     // An incomplete folder names the missing file.
     std::fs::remove_file(ck.join("disc.safetensors")).unwrap();
     let same = Networks::new(&tiny_with(&[]), Device::Cpu);

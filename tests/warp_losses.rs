@@ -4,7 +4,9 @@
 mod common;
 use tch::{Device, Kind, Tensor};
 use xstereo::io::{read_image, read_pfm};
-use xstereo::losses::{appearance, aux_loss, l1, lr_consistency, lsgan_d, lsgan_g, masked_mean, smn_loss, smoothness, ssim, SmnWeights};
+use xstereo::losses::{
+    appearance, aux_loss, l1, lr_consistency, lsgan_d, lsgan_g, masked_mean, smn_loss, smoothness, ssim, SmnWeights,
+};
 use xstereo::models::Disparities;
 use xstereo::warp::{rebuild_left, warp};
 
@@ -70,9 +72,9 @@ fn gradient_wrt_disparity_matches_central_differences() {
         if (pos - pos.round()).abs() < 1e-2 || pos < 0.0 {
             continue;
         }
-        let mut plus = d0.copy();
+        let plus = d0.copy();
         let _ = plus.get(0).get(0).get(y).get(x).fill_(v + eps);
-        let mut minus = d0.copy();
+        let minus = d0.copy();
         let _ = minus.get(0).get(0).get(y).get(x).fill_(v - eps);
         let fd = (f(&plus).double_value(&[]) - f(&minus).double_value(&[])) / (2.0 * eps);
         let an = g.double_value(&[0, 0, y, x]);
@@ -152,7 +154,7 @@ fn shifted_pair(w: i64, h: i64, d: f64) -> (Tensor, Tensor) {
     let xs = Tensor::arange(w, CPU).view([1, 1, 1, w]).expand([1, 3, h, w], false);
     let ys = Tensor::arange(h, CPU).view([1, 1, h, 1]).expand([1, 3, h, w], false);
     let c = Tensor::from_slice(&[0.7f32, 1.3, 2.1]).view([1, 3, 1, 1]);
-    let tex = |x: &Tensor| ((x * 0.45 * &c).sin() * (&ys * 0.3).cos() * 0.4 + 0.5);
+    let tex = |x: &Tensor| (x * 0.45 * &c).sin() * (&ys * 0.3).cos() * 0.4 + 0.5;
     (tex(&xs), tex(&(xs.to_kind(Kind::Float) - d)))
 }
 
@@ -196,12 +198,18 @@ fn aux_loss_is_zero_for_a_perfect_translation_and_disparity() {
 
 #[test]
 fn convention_on_real_ground_truth_warping_right_by_disp_rebuilds_left() {
-    let Some(root) = common::shared_data("stereo_gt") else { return };
+    let Some(root) = common::shared_data("stereo_gt") else {
+        return;
+    };
     let mut scenes: Vec<_> = std::fs::read_dir(&root).unwrap().map(|e| e.unwrap().path()).collect();
     scenes.sort();
     let mut n = 0;
     for s in scenes {
-        let (l, r, g) = (read_image(&s.join("left.png")).unwrap(), read_image(&s.join("right.png")).unwrap(), read_pfm(&s.join("disp.pfm")).unwrap());
+        let (l, r, g) = (
+            read_image(&s.join("left.png")).unwrap(),
+            read_image(&s.join("right.png")).unwrap(),
+            read_pfm(&s.join("disp.pfm")).unwrap(),
+        );
         let lt = l.to_rgb().to_tensor();
         let rt = r.to_rgb().to_tensor();
         let gt = Tensor::from_slice(&g.data).view([1, 1, g.h as i64, g.w as i64]);
@@ -214,7 +222,11 @@ fn convention_on_real_ground_truth_warping_right_by_disp_rebuilds_left() {
         };
         let (right_sign, flipped) = (err(-1.0), err(1.0));
         eprintln!("{}: error {right_sign:.4} with x - d, {flipped:.4} with x + d", s.display());
-        assert!(right_sign < 0.6 * flipped, "{}: warping right.png at x - d ({right_sign}) is not clearly better than x + d ({flipped})", s.display());
+        assert!(
+            right_sign < 0.6 * flipped,
+            "{}: warping right.png at x - d ({right_sign}) is not clearly better than x + d ({flipped})",
+            s.display()
+        );
         n += 1;
     }
     assert!(n > 0);

@@ -22,14 +22,8 @@ fn load_entry(e: &Entry) -> Result<RawPair> {
         Some(p) => Some(read_pfm(p)?),
         None => None,
     };
-    let pair = RawPair {
-        name: e.name.clone(),
-        left_path: e.left.clone(),
-        right_path: e.right.clone(),
-        left,
-        right,
-        disp,
-    };
+    let pair =
+        RawPair { name: e.name.clone(), left_path: e.left.clone(), right_path: e.right.clone(), left, right, disp };
     check_pair(&pair)?;
     Ok(pair)
 }
@@ -53,13 +47,8 @@ impl FolderSource {
             }
         };
         if root.join("left.png").exists() {
-            let name = root
-                .file_name()
-                .map(|s| s.to_string_lossy().to_string())
-                .unwrap_or_else(|| "scene".into());
-            return Ok(FolderSource {
-                entries: vec![scene(root, name)],
-            });
+            let name = root.file_name().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "scene".into());
+            return Ok(FolderSource { entries: vec![scene(root, name)] });
         }
         let mut dirs: Vec<PathBuf> = std::fs::read_dir(root)
             .with_context(|| format!("cannot list {}", root.display()))?
@@ -67,22 +56,14 @@ impl FolderSource {
             .filter(|p| p.is_dir() && p.join("left.png").exists())
             .collect();
         dirs.sort();
-        let entries: Vec<Entry> = dirs
-            .iter()
-            .map(|d| scene(d, d.file_name().unwrap().to_string_lossy().to_string()))
-            .collect();
+        let entries: Vec<Entry> =
+            dirs.iter().map(|d| scene(d, d.file_name().unwrap().to_string_lossy().to_string())).collect();
         if entries.is_empty() {
-            bail!(
-                "{}: no scene folders with left.png and right.png",
-                root.display()
-            );
+            bail!("{}: no scene folders with left.png and right.png", root.display());
         }
         for e in &entries {
             if !e.right.exists() {
-                bail!(
-                    "{}: has left.png but no right.png",
-                    e.left.parent().unwrap().display()
-                );
+                bail!("{}: has left.png but no right.png", e.left.parent().unwrap().display());
             }
         }
         Ok(FolderSource { entries })
@@ -107,8 +88,8 @@ pub struct ListSource {
 
 impl ListSource {
     pub fn open(list: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(list)
-            .with_context(|| format!("cannot read list file {}", list.display()))?;
+        let text =
+            std::fs::read_to_string(list).with_context(|| format!("cannot read list file {}", list.display()))?;
         let base = list.parent().unwrap_or(Path::new("."));
         let mut entries = Vec::new();
         for (n, line) in text.lines().enumerate() {
@@ -118,38 +99,17 @@ impl ListSource {
             }
             let f: Vec<&str> = line.split_whitespace().collect();
             if f.len() < 2 || f.len() > 3 {
-                bail!(
-                    "{}:{}: expected `left right [disp]`, found {} fields",
-                    list.display(),
-                    n + 1,
-                    f.len()
-                );
+                bail!("{}:{}: expected `left right [disp]`, found {} fields", list.display(), n + 1, f.len());
             }
             let p = |s: &str| base.join(s);
-            let e = Entry {
-                name: format!("{}", n + 1),
-                left: p(f[0]),
-                right: p(f[1]),
-                disp: f.get(2).map(|s| p(s)),
-            };
-            for path in [Some(&e.left), Some(&e.right), e.disp.as_ref()]
-                .into_iter()
-                .flatten()
-            {
+            let e = Entry { name: format!("{}", n + 1), left: p(f[0]), right: p(f[1]), disp: f.get(2).map(|s| p(s)) };
+            for path in [Some(&e.left), Some(&e.right), e.disp.as_ref()].into_iter().flatten() {
                 if !path.exists() {
-                    bail!(
-                        "{}:{}: file {} does not exist",
-                        list.display(),
-                        n + 1,
-                        path.display()
-                    );
+                    bail!("{}:{}: file {} does not exist", list.display(), n + 1, path.display());
                 }
             }
             entries.push(Entry {
-                name: Path::new(f[0])
-                    .file_stem()
-                    .map(|s| s.to_string_lossy().to_string())
-                    .unwrap_or(e.name.clone()),
+                name: Path::new(f[0]).file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or(e.name.clone()),
                 ..e
             });
         }

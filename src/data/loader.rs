@@ -49,6 +49,7 @@ pub fn batches_per_epoch(len: usize, batch: usize) -> u64 {
 }
 
 /// Loads batch `b` on the calling thread.
+#[allow(clippy::too_many_arguments)]
 pub fn load_batch(
     src: &dyn PairSource,
     prep: &Prepare,
@@ -103,6 +104,7 @@ pub struct Loader {
 }
 
 impl Loader {
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         src: Arc<dyn PairSource>,
         prep: Prepare,
@@ -134,23 +136,14 @@ impl Loader {
             }));
             receivers.push(rx);
         }
-        Loader {
-            receivers,
-            handles,
-            next: start,
-            start,
-            skipped,
-            waited: Duration::ZERO,
-        }
+        Loader { receivers, handles, next: start, start, skipped, waited: Duration::ZERO }
     }
 
     /// The next batch in order; the time spent blocked is added to `waited`.
     pub fn next_batch(&mut self) -> Result<HostBatch> {
         let k = ((self.next - self.start) % self.receivers.len() as u64) as usize;
         let t0 = Instant::now();
-        let r = self.receivers[k]
-            .recv()
-            .map_err(|_| anyhow::anyhow!("data loader thread stopped"))?;
+        let r = self.receivers[k].recv().map_err(|_| anyhow::anyhow!("data loader thread stopped"))?;
         self.waited += t0.elapsed();
         self.next += 1;
         r

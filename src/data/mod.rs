@@ -41,18 +41,10 @@ pub trait PairSource: Send + Sync {
 /// Checks the channel counts and that left and right agree in size, naming the files.
 pub fn check_pair(p: &RawPair) -> Result<()> {
     if p.left.c != 3 && p.left.c != 1 {
-        bail!(
-            "{}: {} channels (expected 1 or 3)",
-            p.left_path.display(),
-            p.left.c
-        );
+        bail!("{}: {} channels (expected 1 or 3)", p.left_path.display(), p.left.c);
     }
     if p.right.c != 3 && p.right.c != 1 {
-        bail!(
-            "{}: {} channels (expected 1 or 3)",
-            p.right_path.display(),
-            p.right.c
-        );
+        bail!("{}: {} channels (expected 1 or 3)", p.right_path.display(), p.right.c);
     }
     if (p.left.w, p.left.h) != (p.right.w, p.right.h) {
         bail!(
@@ -67,14 +59,7 @@ pub fn check_pair(p: &RawPair) -> Result<()> {
     }
     if let Some(d) = &p.disp {
         if (d.w, d.h) != (p.left.w, p.left.h) {
-            bail!(
-                "ground truth of {} is {}x{}, its left image {}x{}",
-                p.name,
-                d.w,
-                d.h,
-                p.left.w,
-                p.left.h
-            );
+            bail!("ground truth of {} is {}x{}, its left image {}x{}", p.name, d.w, d.h, p.left.w, p.left.h);
         }
     }
     Ok(())
@@ -89,12 +74,8 @@ pub struct Prepare {
 
 impl Prepare {
     pub fn from_config(cfg: &Config) -> Self {
-        let crop = (cfg.data.crop_width > 0)
-            .then_some((cfg.data.crop_width as usize, cfg.data.crop_height as usize));
-        Prepare {
-            size: (cfg.data.width as usize, cfg.data.height as usize),
-            crop,
-        }
+        let crop = (cfg.data.crop_width > 0).then_some((cfg.data.crop_width as usize, cfg.data.crop_height as usize));
+        Prepare { size: (cfg.data.width as usize, cfg.data.height as usize), crop }
     }
 
     pub fn out_size(&self) -> (usize, usize) {
@@ -131,24 +112,12 @@ pub fn open_source(cfg: &Config) -> Result<Arc<dyn PairSource>> {
         DataFormat::Folder => Arc::new(folder::FolderSource::open(std::path::Path::new(&d.root))?),
         DataFormat::List => Arc::new(folder::ListSource::open(std::path::Path::new(&d.root))?),
         DataFormat::Pittsstereo => {
-            let cols = if d.collections.is_empty() {
-                None
-            } else {
-                Some(d.collections.clone())
-            };
-            Arc::new(pitts::PittsSource::open(
-                std::path::Path::new(&d.root),
-                cols.as_deref(),
-                false,
-            )?)
+            let cols = if d.collections.is_empty() { None } else { Some(d.collections.clone()) };
+            Arc::new(pitts::PittsSource::open(std::path::Path::new(&d.root), cols.as_deref(), false)?)
         }
     };
     if src.is_empty() {
-        bail!(
-            "data: no stereo pairs found under {:?} (format {:?})",
-            d.root,
-            d.format
-        );
+        bail!("data: no stereo pairs found under {:?} (format {:?})", d.root, d.format);
     }
     Ok(src)
 }

@@ -11,8 +11,8 @@ use crate::io::Image;
 
 /// The 20 monomials of degree <= 3 in (r, g, b), in the order of the JSON file's "terms".
 pub const TERMS: [&str; 20] = [
-    "1", "r", "g", "b", "r*r", "g*g", "b*b", "r*g", "r*b", "g*b", "r*r*r", "g*g*g", "b*b*b",
-    "r*g*b", "r*r*g", "r*r*b", "g*g*r", "g*g*b", "b*b*r", "b*b*g",
+    "1", "r", "g", "b", "r*r", "g*g", "b*b", "r*g", "r*b", "g*b", "r*r*r", "g*g*g", "b*b*b", "r*g*b", "r*r*g", "r*r*b",
+    "g*g*r", "g*g*b", "b*b*r", "b*b*g",
 ];
 
 /// Coefficients fitted on EPFL 'country' (see the module header), one per entry of `TERMS`.
@@ -46,37 +46,26 @@ pub struct NirModel {
 
 impl Default for NirModel {
     fn default() -> Self {
-        NirModel {
-            coefficients: EPFL_COUNTRY,
-        }
+        NirModel { coefficients: EPFL_COUNTRY }
     }
 }
 
 impl NirModel {
     /// Reads a model in the format of `nir_poly3.json` ("terms" in the order of `TERMS`, "coefficients").
     pub fn from_json(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("cannot read NIR model {}", path.display()))?;
-        let v: serde_json::Value = serde_json::from_str(&text)
-            .with_context(|| format!("{}: not valid JSON", path.display()))?;
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("cannot read NIR model {}", path.display()))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("{}: not valid JSON", path.display()))?;
         let terms: Vec<String> = serde_json::from_value(v["terms"].clone())
             .with_context(|| format!("{}: no \"terms\" list", path.display()))?;
         let coefs: Vec<f64> = serde_json::from_value(v["coefficients"].clone())
             .with_context(|| format!("{}: no \"coefficients\" list", path.display()))?;
         if terms != TERMS {
-            bail!(
-                "{}: terms {:?} differ from the expected cubic terms {:?}",
-                path.display(),
-                terms,
-                TERMS
-            );
+            bail!("{}: terms {:?} differ from the expected cubic terms {:?}", path.display(), terms, TERMS);
         }
         if coefs.len() != 20 {
-            bail!(
-                "{}: expected 20 coefficients, found {}",
-                path.display(),
-                coefs.len()
-            );
+            bail!("{}: expected 20 coefficients, found {}", path.display(), coefs.len());
         }
         let mut c = [0.0; 20];
         c.copy_from_slice(&coefs);
@@ -107,11 +96,7 @@ impl NirModel {
             b * b * r,
             b * b * g,
         ];
-        t.iter()
-            .zip(self.coefficients.iter())
-            .map(|(t, c)| t * c)
-            .sum::<f64>()
-            .clamp(0.0, 1.0)
+        t.iter().zip(self.coefficients.iter()).map(|(t, c)| t * c).sum::<f64>().clamp(0.0, 1.0)
     }
 
     /// Renders a 3-channel RGB image as a 1-channel NIR image.
@@ -120,11 +105,7 @@ impl NirModel {
         let n = rgb.w * rgb.h;
         let mut out = Image::new(1, rgb.h, rgb.w);
         for i in 0..n {
-            out.data[i] = self.apply(
-                rgb.data[i] as f64,
-                rgb.data[n + i] as f64,
-                rgb.data[2 * n + i] as f64,
-            ) as f32;
+            out.data[i] = self.apply(rgb.data[i] as f64, rgb.data[n + i] as f64, rgb.data[2 * n + i] as f64) as f32;
         }
         out
     }

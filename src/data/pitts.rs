@@ -10,22 +10,8 @@ use crate::io::read_image;
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 
-pub const TEST_COLLECTIONS: [&str; 4] = [
-    "20170222_0951",
-    "20170222_1423",
-    "20170223_1639",
-    "20170224_0742",
-];
-pub const CLASSES: [&str; 8] = [
-    "Common",
-    "Light",
-    "Glass",
-    "Glossy",
-    "Vegetation",
-    "Skin",
-    "Clothing",
-    "Bag",
-];
+pub const TEST_COLLECTIONS: [&str; 4] = ["20170222_0951", "20170222_1423", "20170223_1639", "20170224_0742"];
+pub const CLASSES: [&str; 8] = ["Common", "Light", "Glass", "Glossy", "Vegetation", "Skin", "Clothing", "Bag"];
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Keypoint {
@@ -47,8 +33,8 @@ impl Keypoint {
 }
 
 pub fn read_keypoints(path: &Path) -> Result<Vec<Keypoint>> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read keypoint file {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read keypoint file {}", path.display()))?;
     let mut out = Vec::new();
     for (n, line) in text.lines().enumerate() {
         let line = line.trim();
@@ -56,13 +42,7 @@ pub fn read_keypoints(path: &Path) -> Result<Vec<Keypoint>> {
             continue;
         }
         let f: Vec<&str> = line.split_whitespace().collect();
-        let bad = || {
-            anyhow::anyhow!(
-                "{}:{}: expected `x y d c`, found {line:?}",
-                path.display(),
-                n + 1
-            )
-        };
+        let bad = || anyhow::anyhow!("{}:{}: expected `x y d c`, found {line:?}", path.display(), n + 1);
         if f.len() != 4 {
             return Err(bad());
         }
@@ -73,12 +53,7 @@ pub fn read_keypoints(path: &Path) -> Result<Vec<Keypoint>> {
         if c.fract() != 0.0 || !(0.0..8.0).contains(&c) {
             bail!("{}:{}: class {c} is not one of 0..7", path.display(), n + 1);
         }
-        out.push(Keypoint {
-            x,
-            y,
-            d,
-            class: c as usize,
-        });
+        out.push(Keypoint { x, y, d, class: c as usize });
     }
     Ok(out)
 }
@@ -102,10 +77,7 @@ impl PittsSource {
     pub fn open(root: &Path, collections: Option<&[String]>, test: bool) -> Result<Self> {
         let lists = root.join("lists");
         if !lists.is_dir() {
-            bail!(
-                "{}: not a PittsStereo-RGBNIR root (no lists/ folder)",
-                root.display()
-            );
+            bail!("{}: not a PittsStereo-RGBNIR root (no lists/ folder)", root.display());
         }
         let chosen: Vec<String> = match collections {
             Some(c) => c.to_vec(),
@@ -113,24 +85,17 @@ impl PittsSource {
                 let mut all: Vec<String> = std::fs::read_dir(&lists)
                     .with_context(|| format!("cannot list {}", lists.display()))?
                     .filter_map(|e| e.ok())
-                    .filter_map(|e| {
-                        e.file_name()
-                            .to_str()
-                            .and_then(|n| n.strip_suffix(".txt"))
-                            .map(String::from)
-                    })
+                    .filter_map(|e| e.file_name().to_str().and_then(|n| n.strip_suffix(".txt")).map(String::from))
                     .collect();
                 all.sort();
-                all.into_iter()
-                    .filter(|c| TEST_COLLECTIONS.contains(&c.as_str()) == test)
-                    .collect()
+                all.into_iter().filter(|c| TEST_COLLECTIONS.contains(&c.as_str()) == test).collect()
             }
         };
         let mut entries = Vec::new();
         for col in &chosen {
             let list = lists.join(format!("{col}.txt"));
-            let text = std::fs::read_to_string(&list)
-                .with_context(|| format!("cannot read list file {}", list.display()))?;
+            let text =
+                std::fs::read_to_string(&list).with_context(|| format!("cannot read list file {}", list.display()))?;
             for (n, line) in text.lines().enumerate() {
                 let line = line.trim();
                 if line.is_empty() {
@@ -138,7 +103,11 @@ impl PittsSource {
                 }
                 let f: Vec<&str> = line.split_whitespace().collect();
                 if f.len() < 2 {
-                    bail!("{}:{}: expected `collection key rgb_exposure nir_exposure red_gain blue_gain`", list.display(), n + 1);
+                    bail!(
+                        "{}:{}: expected `collection key rgb_exposure nir_exposure red_gain blue_gain`",
+                        list.display(),
+                        n + 1
+                    );
                 }
                 let (c, key) = (f[0], f[1]);
                 let dir = root.join("data").join(c);

@@ -105,25 +105,15 @@ impl Surface {
             }
         };
         let colour = match material {
-            Material::Paint | Material::Print => [
-                rng.range_f(0.1, 0.95),
-                rng.range_f(0.1, 0.95),
-                rng.range_f(0.1, 0.95),
-            ],
-            Material::Vegetation => [
-                rng.range_f(0.05, 0.25),
-                rng.range_f(0.3, 0.6),
-                rng.range_f(0.05, 0.2),
-            ],
+            Material::Paint | Material::Print => {
+                [rng.range_f(0.1, 0.95), rng.range_f(0.1, 0.95), rng.range_f(0.1, 0.95)]
+            }
+            Material::Vegetation => [rng.range_f(0.05, 0.25), rng.range_f(0.3, 0.6), rng.range_f(0.05, 0.2)],
             Material::DarkCloth => {
                 let v = rng.range_f(0.05, 0.18);
                 [v, v * rng.range_f(0.8, 1.2), v * rng.range_f(0.8, 1.4)]
             }
-            Material::Light => [
-                rng.range_f(0.8, 1.0),
-                rng.range_f(0.7, 0.9),
-                rng.range_f(0.4, 0.6),
-            ],
+            Material::Light => [rng.range_f(0.8, 1.0), rng.range_f(0.7, 0.9), rng.range_f(0.4, 0.6)],
         };
         Surface {
             material,
@@ -138,16 +128,8 @@ impl Surface {
     fn shade(&self, x: f64, y: f64, nir: &NirModel) -> ([f64; 3], f64) {
         let t = fbm(x, y, self.cell, self.tex_seed);
         let t2 = fbm(x, y, self.cell * 0.7, self.tex_seed ^ 0xABCD);
-        let stripe = self
-            .stripes
-            .map(|p| {
-                if ((x + y * 0.3) / p).floor() as i64 % 2 == 0 {
-                    1.0
-                } else {
-                    0.55
-                }
-            })
-            .unwrap_or(1.0);
+        let stripe =
+            self.stripes.map(|p| if ((x + y * 0.3) / p).floor() as i64 % 2 == 0 { 1.0 } else { 0.55 }).unwrap_or(1.0);
         let k = (0.45 + 0.55 * t) * stripe;
         let vis = self.colour.map(|c| (c * k).clamp(0.0, 1.0));
         let n = match self.material {
@@ -217,8 +199,8 @@ pub fn scene_views(seed: u64, index: u64, w: usize, h: usize) -> SceneViews {
                 None => (&bg, bg_disp(yf)),
             };
             let (vis, n) = surf.shade(xf, yf, &nir);
-            for c in 0..3 {
-                v.left_vis.set(c, y, x, (vis[c] + noise(c as u64)).clamp(0.0, 1.0) as f32);
+            for (c, val) in vis.iter().enumerate() {
+                v.left_vis.set(c, y, x, (val + noise(c as u64)).clamp(0.0, 1.0) as f32);
             }
             v.left_nir.set(0, y, x, (n * nir_gain + nir_offset + noise(3)).clamp(0.0, 1.0) as f32);
             v.disp.data[y * w + x] = d as f32;
@@ -228,8 +210,8 @@ pub fn scene_views(seed: u64, index: u64, w: usize, h: usize) -> SceneViews {
                 None => (&bg, xf + bg_disp(yf)),
             };
             let (vis, n) = surf.shade(xs, yf, &nir);
-            for c in 0..3 {
-                v.right_vis.set(c, y, x, (vis[c] + noise(4 + c as u64)).clamp(0.0, 1.0) as f32);
+            for (c, val) in vis.iter().enumerate() {
+                v.right_vis.set(c, y, x, (val + noise(4 + c as u64)).clamp(0.0, 1.0) as f32);
             }
             v.right_nir.set(0, y, x, (n * nir_gain + nir_offset + noise(7)).clamp(0.0, 1.0) as f32);
         }

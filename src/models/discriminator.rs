@@ -17,12 +17,7 @@ pub struct PatchGan {
 
 impl PatchGan {
     pub fn new(p: nn::Path, width: f64) -> Self {
-        let (a, b, c, d) = (
-            ch(64, width),
-            ch(128, width),
-            ch(256, width),
-            ch(512, width),
-        );
+        let (a, b, c, d) = (ch(64, width), ch(128, width), ch(256, width), ch(512, width));
         PatchGan {
             c64: gauss_conv(&p / "c64", 3, a, 4, 2, 1),
             c128: gauss_conv(&p / "c128", a, b, 4, 2, 1),

@@ -69,24 +69,11 @@ impl DispNet {
         for (i, k) in (1..=5).rev().enumerate() {
             let u = c(up_ch[i]);
             upconv.push(kaiming_upconv(&p / format!("upconv{k}"), prev, u));
-            iconv.push(kaiming_conv(
-                &p / format!("iconv{k}"),
-                u + 2 + c(skip_ch[i]),
-                u,
-                3,
-                1,
-            ));
+            iconv.push(kaiming_conv(&p / format!("iconv{k}"), u + 2 + c(skip_ch[i]), u, 3, 1));
             pr.push(kaiming_conv(&p / format!("pr{k}"), u, 2, 3, 1));
             prev = u;
         }
-        DispNet {
-            enc,
-            pr6,
-            upconv,
-            iconv,
-            pr,
-            eta,
-        }
+        DispNet { enc, pr6, upconv, iconv, pr, eta }
     }
 
     /// The SMN input: instance-normalised left and right images concatenated on channels.
@@ -106,23 +93,16 @@ impl DispNet {
         let skips = [&feats[7], &feats[5], &feats[3], &feats[1], &feats[0]];
         let mut raw = self.pr6.forward(&y);
         let mut outs = Vec::with_capacity(5);
-        for i in 0..5 {
+        for (i, skip) in skips.into_iter().enumerate() {
             let up = lrelu(&self.upconv[i].forward(&y), SLOPE);
             let (h, w) = (up.size()[2], up.size()[3]);
             let raw_up = raw.upsample_bilinear2d([h, w], false, None, None);
-            y = lrelu(
-                &self.iconv[i].forward(&Tensor::cat(&[&up, &raw_up, skips[i]], 1)),
-                SLOPE,
-            );
+            y = lrelu(&self.iconv[i].forward(&Tensor::cat(&[&up, &raw_up, skip], 1)), SLOPE);
             raw = self.pr[i].forward(&y);
             outs.push(raw.shallow_clone());
         }
         // outs: pr5, pr4, pr3, pr2, pr1; return pr1..pr4 (finest first) through the disparity head.
-        let scales = outs[1..]
-            .iter()
-            .rev()
-            .map(|r| (r * self.eta).clamp(0.0, 1.0))
-            .collect();
+        let scales = outs[1..].iter().rev().map(|r| (r * self.eta).clamp(0.0, 1.0)).collect();
         Disparities { scales }
     }
 }

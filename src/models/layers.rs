@@ -5,21 +5,11 @@ use tch::nn::{self, Init, Module};
 use tch::Tensor;
 
 /// N(0, 0.02) weights and zero biases: the STN and discriminator initialisation (CycleGAN).
-pub fn gauss_conv(
-    p: nn::Path,
-    cin: i64,
-    cout: i64,
-    k: i64,
-    stride: i64,
-    padding: i64,
-) -> nn::Conv2D {
+pub fn gauss_conv(p: nn::Path, cin: i64, cout: i64, k: i64, stride: i64, padding: i64) -> nn::Conv2D {
     let cfg = nn::ConvConfig {
         stride,
         padding,
-        ws_init: Init::Randn {
-            mean: 0.0,
-            stdev: 0.02,
-        },
+        ws_init: Init::Randn { mean: 0.0, stdev: 0.02 },
         bs_init: Init::Const(0.0),
         ..Default::default()
     };
@@ -32,10 +22,7 @@ pub fn gauss_upconv(p: nn::Path, cin: i64, cout: i64) -> nn::ConvTranspose2D {
         stride: 2,
         padding: 1,
         output_padding: 1,
-        ws_init: Init::Randn {
-            mean: 0.0,
-            stdev: 0.02,
-        },
+        ws_init: Init::Randn { mean: 0.0, stdev: 0.02 },
         bs_init: Init::Const(0.0),
         ..Default::default()
     };
@@ -68,17 +55,7 @@ pub fn kaiming_upconv(p: nn::Path, cin: i64, cout: i64) -> nn::ConvTranspose2D {
 
 /// Instance normalisation over each channel of each image, no affine parameters, no running stats.
 pub fn instance_norm(x: &Tensor) -> Tensor {
-    Tensor::instance_norm(
-        x,
-        None::<&Tensor>,
-        None::<&Tensor>,
-        None::<&Tensor>,
-        None::<&Tensor>,
-        true,
-        0.1,
-        1e-5,
-        true,
-    )
+    Tensor::instance_norm(x, None::<&Tensor>, None::<&Tensor>, None::<&Tensor>, None::<&Tensor>, true, 0.1, 1e-5, true)
 }
 
 /// Leaky ReLU with a chosen slope (tch's `leaky_relu` has the fixed slope 0.01).
@@ -100,10 +77,7 @@ pub struct ResBlock {
 
 impl ResBlock {
     pub fn new(p: nn::Path, c: i64) -> Self {
-        ResBlock {
-            conv1: gauss_conv(&p / "conv1", c, c, 3, 1, 0),
-            conv2: gauss_conv(&p / "conv2", c, c, 3, 1, 0),
-        }
+        ResBlock { conv1: gauss_conv(&p / "conv1", c, c, 3, 1, 0), conv2: gauss_conv(&p / "conv2", c, c, 3, 1, 0) }
     }
 }
 

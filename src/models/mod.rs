@@ -50,15 +50,7 @@ impl Networks {
             SmnInput::Ori => 6,
         };
         let smn = DispNet::new(&smn_vs.root() / "smn", in_ch, m.smn_width, m.eta);
-        Networks {
-            stn_vs,
-            disc_vs,
-            smn_vs,
-            stn,
-            d_a,
-            d_b,
-            smn,
-        }
+        Networks { stn_vs, disc_vs, smn_vs, stn, d_a, d_b, smn }
     }
 
     /// (group name, store) for every group that has variables.
@@ -85,9 +77,5 @@ impl Networks {
 
 /// Number of scalar parameters in a store, optionally only those whose name starts with `prefix`.
 pub fn count_params(vs: &nn::VarStore, prefix: &str) -> i64 {
-    vs.variables()
-        .iter()
-        .filter(|(k, _)| k.starts_with(prefix))
-        .map(|(_, t)| t.numel() as i64)
-        .sum()
+    vs.variables().iter().filter(|(k, _)| k.starts_with(prefix)).map(|(_, t)| t.numel() as i64).sum()
 }

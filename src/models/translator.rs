@@ -27,9 +27,7 @@ impl Encoder {
             c1: gauss_conv(&p / "c7s1", 3, c64, 7, 1, 0),
             d1: gauss_conv(&p / "d128", c64, c128, 3, 2, 1),
             d2: gauss_conv(&p / "d256", c128, c256, 3, 2, 1),
-            res: (0..blocks)
-                .map(|i| ResBlock::new(&p / format!("res{i}"), c256))
-                .collect(),
+            res: (0..blocks).map(|i| ResBlock::new(&p / format!("res{i}"), c256)).collect(),
         }
     }
 }
@@ -59,9 +57,7 @@ impl Decoder {
     pub fn new(p: nn::Path, width: f64, blocks: usize) -> Self {
         let (c64, c128, c256) = (ch(64, width), ch(128, width), ch(256, width));
         Decoder {
-            res: (0..blocks)
-                .map(|i| ResBlock::new(&p / format!("res{i}"), c256))
-                .collect(),
+            res: (0..blocks).map(|i| ResBlock::new(&p / format!("res{i}"), c256)).collect(),
             u1: gauss_upconv(&p / "u128", c256, c128),
             u2: gauss_upconv(&p / "u64", c128, c64),
             out: gauss_conv(&p / "c7s1", c64, 3, 7, 1, 0),
@@ -82,18 +78,12 @@ impl Module for Decoder {
 }
 
 #[derive(Debug)]
+#[allow(clippy::large_enum_variant)] // one value per translator; never moved in a hot path
 enum Kind {
     /// Shared encoder F, decoders G_A, G_B.
-    FCycle {
-        f: Encoder,
-        g_a: Decoder,
-        g_b: Decoder,
-    },
+    FCycle { f: Encoder, g_a: Decoder, g_b: Decoder },
     /// Two full generators, each an encoder and a decoder of its own.
-    Cycle {
-        g_ab: (Encoder, Decoder),
-        g_ba: (Encoder, Decoder),
-    },
+    Cycle { g_ab: (Encoder, Decoder), g_ba: (Encoder, Decoder) },
 }
 
 /// Everything the GAN step needs from one forward pass (images in [-1, 1]).

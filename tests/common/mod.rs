@@ -20,7 +20,8 @@ pub fn tiny_with(sets: &[&str]) -> Config {
 
 /// `../shared/data` (or $XSTEREO_SHARED_DATA), or None with a message saying the test is skipped.
 pub fn shared_data(sub: &str) -> Option<PathBuf> {
-    let root = std::env::var("XSTEREO_SHARED_DATA").map(PathBuf::from).unwrap_or_else(|_| repo().join("../shared/data"));
+    let root =
+        std::env::var("XSTEREO_SHARED_DATA").map(PathBuf::from).unwrap_or_else(|_| repo().join("../shared/data"));
     let p = root.join(sub);
     if p.exists() {
         Some(p)

@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# A cross-spectral benchmark with real ground truth (README "Benchmark"). It renders the right views of
+# the real RGB stereo scenes in ../shared/data/stereo_gt in NIR (xstereo simulate render), trains every
+# ablation row on the cpu-small preset, evaluates them on held-out rendered scenes, and sets OpenCV's
+# StereoSGBM beside them on the same renderings and on the original RGB pairs.
+#   train: rendered kitti2012_000070, eth3d_playground, mb2001_tsukuba + the 3 real VIS/NIR pairs
+#          of cross_spectral/ + 64 procedural scenes (256x192)
+#   test:  rendered mb2001_venus, mb2003_teddy, mb2003_cones, eth3d_terrace
+# Usage: scripts/benchmark.sh [OUT] [extra xstereo ablate args, e.g. --set train.iterations=100]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out="${1:-checkpoints/benchmark}"; shift || true
+shared="${XSTEREO_SHARED_DATA:-../shared/data}"
+[[ -d "$shared/stereo_gt" ]] || { echo "benchmark: $shared/stereo_gt is absent" >&2; exit 1; }
+eval "$(scripts/libtorch.sh --env)"
+cargo build --release --quiet
+bin=target/release/xstereo
+mkdir -p "$out"
+"$bin" simulate render --input "$shared/stereo_gt" --out "$out/rendered" >/dev/null
+rm -rf "$out/train" "$out/test" "$out/test_rgb"
+mkdir -p "$out/train" "$out/test" "$out/test_rgb"
+for s in kitti2012_000070 eth3d_playground mb2001_tsukuba; do cp -r "$out/rendered/$s" "$out/train/"; done
+for s in "$shared"/cross_spectral/*/; do cp -r "$s" "$out/train/"; done
+"$bin" simulate procedural --count 64 --size 256x192 --seed 77 --out "$out/train" >/dev/null
+for s in mb2001_venus mb2003_teddy mb2003_cones eth3d_terrace; do
+  cp -r "$out/rendered/$s" "$out/test/"
+  cp -r "$shared/stereo_gt/$s" "$out/test_rgb/"
+done
+"$bin" ablate --config configs/cpu-small.toml --set data.format=folder --set "data.root=$out/train" \
+  --eval-data "$out/test" --out "$out/ablate" --quiet "$@"
+# SGBM in a small virtual environment of its own (cached beside libtorch).
+venv="${XSTEREO_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/xstereo}/sgbm-venv"
+if [[ ! -x "$venv/bin/python" ]] || ! "$venv/bin/python" -c 'import cv2' 2>/dev/null; then
+  python3 -m venv "$venv"
+  "$venv/bin/pip" install --quiet opencv-python-headless numpy
+fi
+"$venv/bin/python" scripts/sgbm.py "$out/test" > "$out/sgbm_rendered.json"
+"$venv/bin/python" scripts/sgbm.py "$out/test_rgb" > "$out/sgbm_rgb.json"
+"$venv/bin/python" - "$out" <<'PY'
+import json, sys, csv
+out = sys.argv[1]
+rows = list(csv.reader(open(f"{out}/ablate/ablation.csv")))
+head, body = rows[0], rows[1:]
+scenes = ["mb2001_venus", "mb2003_teddy", "mb2003_cones", "eth3d_terrace"]
+col = {h: i for i, h in enumerate(head)}
+lines = ["| Method | input | " + " | ".join(f"{s} RMSE / bad-2" for s in scenes) + " | mean RMSE | mean bad-2 |",
+         "|---|---|" + "---|" * (len(scenes) + 2)]
+for r in body:
+    cells = [f"{float(r[col[s + ' RMSE']]):.2f} / {float(r[col[s + ' bad-2']]):.1f}" for s in scenes]
+    lines.append(f"| {r[1]} | VIS + rendered NIR | " + " | ".join(cells) + f" | {float(r[col['mean RMSE']]):.2f} | {float(r[col['mean bad-2']]):.1f} |")
+for name, f, inp in [("StereoSGBM", "sgbm_rendered.json", "VIS + rendered NIR"), ("StereoSGBM", "sgbm_rgb.json", "original RGB pair")]:
+    j = json.load(open(f"{out}/{f}"))
+    cells = [f"{j[s]['rmse']:.2f} / {j[s]['bad2']:.1f}" for s in scenes]
+    lines.append(f"| {name} | {inp} | " + " | ".join(cells) + f" | {j['mean']['rmse']:.2f} | {j['mean']['bad2']:.1f} |")
+open(f"{out}/benchmark.md", "w").write("\n".join(lines) + "\n")
+print("\n".join(lines))
+PY
+echo "table: $out/benchmark.md"
