@@ -164,9 +164,12 @@ enum Cmd {
         /// train (the four steps and inference) or losses (warper and SMN loss).
         #[arg(long, default_value = "train")]
         what: String,
-        /// Timed iterations (after 2 untimed).
+        /// Timed iterations.
         #[arg(long, default_value_t = 5)]
         iters: usize,
+        /// Untimed iterations first.
+        #[arg(long, default_value_t = 2)]
+        warmup: usize,
     },
 }
 
@@ -359,7 +362,7 @@ fn run_cli(cli: Cli) -> Result<()> {
                 let out_dir = out_dir.context("--folder / --list need --out-dir")?;
                 let entries = match (&folder, &list) {
                     (Some(f), _) => data::folder::FolderSource::open(f)?.entries,
-                    (_, Some(l)) => data::folder::ListSource::open(l)?.entries,
+                    (_, Some(l)) => data::folder::FolderSource::open_list(l)?.entries,
                     _ => unreachable!(),
                 };
                 let b = bar(entries.len() as u64);
@@ -447,7 +450,7 @@ fn run_cli(cli: Cli) -> Result<()> {
             let c = load_config(&cfg, &[])?;
             print!("{}", summary::report(&c, !no_shapes));
         }
-        Cmd::Bench { cfg, size, what, iters } => {
+        Cmd::Bench { cfg, size, what, iters, warmup } => {
             let mut extra = vec![];
             if let Some(s) = &size {
                 let (w, h) = parse_size(s)?;
@@ -461,7 +464,7 @@ fn run_cli(cli: Cli) -> Result<()> {
             let c = load_config(&cfg, &extra)?;
             let d = dev()?;
             let v = match what.as_str() {
-                "train" => bench::bench_train(&c, d, g.seed, 2, iters, threads)?,
+                "train" => bench::bench_train(&c, d, g.seed, warmup, iters, threads)?,
                 "losses" => {
                     let (w, h) = size.as_deref().map(parse_size).transpose()?.unwrap_or((512, 384));
                     bench::bench_losses(d, c.train.batch as i64, w as i64, h as i64, iters, threads)

@@ -85,3 +85,41 @@ fn simulate_procedural_writes_the_folder_layout() {
     let expect = xstereo::data::procedural::scene(3, 1, 96, 64);
     assert_eq!(d.data, expect.disp.unwrap().data, "the written ground truth is the scene's, exactly");
 }
+
+#[test]
+fn sigterm_finishes_the_step_writes_a_checkpoint_and_resume_continues() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny.toml");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_xstereo"))
+        .args(["train", "--config", cfg, "--set", "train.iterations=100000", "--set", "train.checkpoint_every=1000"])
+        .args(["--out", run.to_str().unwrap(), "--quiet", "--device", "cpu", "--threads", "1"])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait until it is training (a few metrics lines), then ask it to stop.
+    let metrics = run.join("metrics.jsonl");
+    let t0 = std::time::Instant::now();
+    while std::fs::read_to_string(&metrics).map(|s| s.lines().count()).unwrap_or(0) < 3 {
+        assert!(t0.elapsed().as_secs() < 120, "training did not start");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let st = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    assert!(st.success());
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("interrupt") && err.contains("--resume"), "{err}");
+    let ck = xstereo::checkpoint::list(&run);
+    let (step, _) = ck.last().expect("a checkpoint was written on SIGTERM");
+    assert!(*step >= 3 && *step < 1000, "checkpoint at the interrupted step, not a scheduled one: {step}");
+    let lines = std::fs::read_to_string(&metrics).unwrap().lines().count() as u64;
+    assert_eq!(lines, *step, "the step in progress was finished and logged");
+    // Resume picks it up and continues.
+    let o = Command::new(env!("CARGO_BIN_EXE_xstereo"))
+        .args(["train", "--resume", run.to_str().unwrap(), "--max-steps", "2", "--quiet", "--device", "cpu"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(xstereo::checkpoint::list(&run).last().unwrap().0, step + 2);
+}

@@ -7,7 +7,7 @@ use std::path::Path;
 use std::sync::atomic::AtomicUsize;
 use std::sync::Arc;
 use tch::{Kind, Tensor};
-use xstereo::data::folder::{FolderSource, ListSource};
+use xstereo::data::folder::FolderSource;
 use xstereo::data::loader::{batch_indices, load_batch, Loader};
 use xstereo::data::nir::NirModel;
 use xstereo::data::pitts::{read_keypoints, PittsSource};
@@ -77,10 +77,10 @@ fn malformed_keypoint_and_list_lines_name_the_file_and_line() {
     let list = dir.path().join("pairs.txt");
     write_png(&dir.path().join("l.png"), &solid(3, 8, 8, 0.2)).unwrap();
     std::fs::write(&list, "# comment\nl.png l.png\nl.png\n").unwrap();
-    let e = format!("{:#}", ListSource::open(&list).err().unwrap());
+    let e = format!("{:#}", FolderSource::open_list(&list).err().unwrap());
     assert!(e.contains("pairs.txt:3"), "{e}");
     std::fs::write(&list, "l.png missing.png\n").unwrap();
-    let e = format!("{:#}", ListSource::open(&list).err().unwrap());
+    let e = format!("{:#}", FolderSource::open_list(&list).err().unwrap());
     assert!(e.contains("pairs.txt:1") && e.contains("missing.png"), "{e}");
 }
 

@@ -28,6 +28,7 @@ fn load_entry(e: &Entry) -> Result<RawPair> {
     Ok(pair)
 }
 
+/// Pairs of the folder layout or of a list file.
 pub struct FolderSource {
     pub entries: Vec<Entry>,
 }
@@ -68,26 +69,9 @@ impl FolderSource {
         }
         Ok(FolderSource { entries })
     }
-}
 
-impl PairSource for FolderSource {
-    fn len(&self) -> usize {
-        self.entries.len()
-    }
-    fn name(&self, i: usize) -> String {
-        self.entries[i].name.clone()
-    }
-    fn load(&self, i: usize) -> Result<RawPair> {
-        load_entry(&self.entries[i])
-    }
-}
-
-pub struct ListSource {
-    pub entries: Vec<Entry>,
-}
-
-impl ListSource {
-    pub fn open(list: &Path) -> Result<Self> {
+    /// A list file: lines `left right [disp]`, paths relative to the list's folder, `#` comments.
+    pub fn open_list(list: &Path) -> Result<Self> {
         let text =
             std::fs::read_to_string(list).with_context(|| format!("cannot read list file {}", list.display()))?;
         let base = list.parent().unwrap_or(Path::new("."));
@@ -108,19 +92,18 @@ impl ListSource {
                     bail!("{}:{}: file {} does not exist", list.display(), n + 1, path.display());
                 }
             }
-            entries.push(Entry {
-                name: Path::new(f[0]).file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or(e.name.clone()),
-                ..e
-            });
+            // Named by the left path without its extension, so that outputs of many pairs do not collide.
+            let stem = Path::new(f[0]).with_extension("");
+            entries.push(Entry { name: stem.to_string_lossy().replace(['/', '\\'], "_"), ..e });
         }
         if entries.is_empty() {
             bail!("{}: the list is empty", list.display());
         }
-        Ok(ListSource { entries })
+        Ok(FolderSource { entries })
     }
 }
 
-impl PairSource for ListSource {
+impl PairSource for FolderSource {
     fn len(&self) -> usize {
         self.entries.len()
     }

@@ -110,7 +110,7 @@ pub fn open_source(cfg: &Config) -> Result<Arc<dyn PairSource>> {
             d.height as usize,
         )),
         DataFormat::Folder => Arc::new(folder::FolderSource::open(std::path::Path::new(&d.root))?),
-        DataFormat::List => Arc::new(folder::ListSource::open(std::path::Path::new(&d.root))?),
+        DataFormat::List => Arc::new(folder::FolderSource::open_list(std::path::Path::new(&d.root))?),
         DataFormat::Pittsstereo => {
             let cols = if d.collections.is_empty() { None } else { Some(d.collections.clone()) };
             Arc::new(pitts::PittsSource::open(std::path::Path::new(&d.root), cols.as_deref(), false)?)
