@@ -5,7 +5,7 @@
 //! Disparity head: a fraction of the input width, clamp(eta * raw, 0, 1), so in pixels it lies in
 //! [0, width] (METHOD.md "(choice)": the fraction, as DMC on the same data with the same eta).
 
-use super::layers::{ch, instance_norm, kaiming_conv, kaiming_upconv, lrelu};
+use super::layers::{ch, instance_norm, kaiming_conv, kaiming_upconv, lrelu, prediction_conv};
 use tch::nn::{self, Module};
 use tch::Tensor;
 
@@ -60,7 +60,7 @@ impl DispNet {
             enc.push(kaiming_conv(&p / name, cin, c(cout), k, s));
             cin = c(cout);
         }
-        let pr6 = kaiming_conv(&p / "pr6", c(1024), 2, 3, 1);
+        let pr6 = prediction_conv(&p / "pr6", c(1024));
         // Decoder levels k = 5..1: upconv channels, skip channels (conv5b, conv4b, conv3b, conv2, conv1).
         let up_ch = [512, 256, 128, 64, 32];
         let skip_ch = [512, 512, 256, 128, 64];
@@ -70,7 +70,7 @@ impl DispNet {
             let u = c(up_ch[i]);
             upconv.push(kaiming_upconv(&p / format!("upconv{k}"), prev, u));
             iconv.push(kaiming_conv(&p / format!("iconv{k}"), u + 2 + c(skip_ch[i]), u, 3, 1));
-            pr.push(kaiming_conv(&p / format!("pr{k}"), u, 2, 3, 1));
+            pr.push(prediction_conv(&p / format!("pr{k}"), u));
             prev = u;
         }
         DispNet { enc, pr6, upconv, iconv, pr, eta }

@@ -41,6 +41,22 @@ pub fn kaiming_conv(p: nn::Path, cin: i64, cout: i64, k: i64, stride: i64) -> nn
     nn::conv2d(p, cin, cout, k, cfg)
 }
 
+/// DispNet's prediction layers pr_k (3x3 -> 2 channels): Kaiming-normal weights scaled by 0.1 and biases
+/// of 1, so that every raw prediction starts near 1 (disparity eta * 1 of the width) instead of half of
+/// them starting below the clamp at 0, where they get no gradient. (Our choice: the paper gives no
+/// bias initialisation; METHOD.md notes the fraction-of-width head keeps raw outputs near 1.)
+pub fn prediction_conv(p: nn::Path, cin: i64) -> nn::Conv2D {
+    let stdev = (2.0 / (cin * 9) as f64).sqrt();
+    let cfg = nn::ConvConfig {
+        stride: 1,
+        padding: 1,
+        ws_init: Init::Randn { mean: 0.0, stdev },
+        bs_init: Init::Const(1.0),
+        ..Default::default()
+    };
+    nn::conv2d(p, cin, 2, 3, cfg)
+}
+
 /// ConvTranspose 4x4, stride 2, padding 1 (exact x2), Kaiming-normal: DispNet's upconvolutions.
 pub fn kaiming_upconv(p: nn::Path, cin: i64, cout: i64) -> nn::ConvTranspose2D {
     let cfg = nn::ConvTransposeConfig {
