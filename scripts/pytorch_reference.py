@@ -195,6 +195,7 @@ def main():
     ap.add_argument("--size", default="512x384")
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--iters", type=int, default=5)
+    ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--pool", type=int, default=50)
     a = ap.parse_args()
@@ -217,7 +218,7 @@ def main():
     flip = lambda x: torch.where(torch.rand(x.shape[0], 1, 1, 1) < 0.5, x.flip(3), x)
     unit = lambda x: (x + 1) * 0.5
     times, steps = [], [[], [], [], []]
-    for it in range(2 + a.iters):
+    for it in range(a.warmup + a.iters):
         A = torch.rand(a.batch, 3, h, w) * 2 - 1
         B = torch.rand(a.batch, 3, h, w) * 2 - 1
         t0 = time.perf_counter()
@@ -264,7 +265,7 @@ def main():
         lx.backward()
         opt_x.step()
         t1 = time.perf_counter(); s4 = t1 - tt
-        if it >= 2:
+        if it >= a.warmup:
             times.append(t1 - t0)
             for k, v in enumerate((s1, s2, s3, s4)):
                 steps[k].append(v)
@@ -272,12 +273,12 @@ def main():
     B1 = torch.rand(1, 3, h, w) * 2 - 1
     inf = []
     with torch.no_grad():
-        for it in range(2 + max(3, a.iters)):
+        for it in range(a.warmup + max(3, a.iters)):
             t0 = time.perf_counter()
             x = torch.cat([inorm(torch.cat([A1, GB(F(A1))], 1)), inorm(torch.cat([GA(F(B1)), B1], 1))], 1)
             d = Fn.interpolate(S(x)[0][:, 0:1], size=(h, w), mode="bilinear", align_corners=False) * w
             d.cpu()
-            if it >= 2:
+            if it >= a.warmup:
                 inf.append(time.perf_counter() - t0)
     med = statistics.median
     print(json.dumps({
