@@ -91,7 +91,7 @@ fn sigterm_finishes_the_step_writes_a_checkpoint_and_resume_continues() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny.toml");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_xstereo"))
+    let child = Command::new(env!("CARGO_BIN_EXE_xstereo"))
         .args(["train", "--config", cfg, "--set", "train.iterations=100000", "--set", "train.checkpoint_every=1000"])
         .args(["--out", run.to_str().unwrap(), "--quiet", "--device", "cpu", "--threads", "1"])
         .stderr(std::process::Stdio::piped())
