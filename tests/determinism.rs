@@ -1,0 +1,103 @@
+//! Tests whose outcome depends on libtorch's global random generator (network initialisation): they
+//! live in a test binary of their own and hold one lock, so that no other test draws from the generator
+//! between a seed and the initialisation it seeds.
+
+mod common;
+use common::{max_abs_diff, tiny_run, tiny_with};
+use std::collections::HashMap;
+use std::sync::Mutex;
+use tch::{Device, Kind, Tensor};
+use xstereo::checkpoint;
+use xstereo::train::Trainer;
+
+static RNG: Mutex<()> = Mutex::new(());
+
+/// A same-spectrum pair with a constant disparity `d` px: right(x) = left(x + d).
+fn constant_disparity_pair(n: i64, w: i64, h: i64, d: f64, phase: f64) -> (Tensor, Tensor) {
+    let opts = (Kind::Float, Device::Cpu);
+    let xs = Tensor::arange(w, opts).view([1, 1, 1, w]).expand([n, 3, h, w], false);
+    let ys = Tensor::arange(h, opts).view([1, 1, h, 1]).expand([n, 3, h, w], false);
+    let c = Tensor::from_slice(&[0.31f32, 0.53, 0.77]).view([1, 3, 1, 1]);
+    let tex = |x: &Tensor| (x * &c + phase).sin() * ((&ys * 0.21 + phase).cos() + (x * 0.11 + &ys * 0.17).sin()) * 0.3;
+    (tex(&xs.shallow_clone()), tex(&(xs + d)))
+}
+
+#[test]
+fn the_smn_alone_learns_a_known_constant_disparity() {
+    let _g = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    // Only SMN (no translator), same-spectrum input: a 64x64 textured pair shifted by 4 px.
+    let cfg = tiny_with(&[
+        "model.translator=\"none\"",
+        "model.smn_input=\"ori\"",
+        "loss.aux=false",
+        "loss.supervision=\"cross\"",
+        "model.smn_width=0.125",
+        "train.lr=0.001",
+    ]);
+    let mut t = Trainer::new(&cfg, Device::Cpu, 4);
+    let d_true = 4.0;
+    let err = |t: &Trainer| {
+        let (a, b) = constant_disparity_pair(1, 64, 64, d_true, 0.9);
+        let d = xstereo::train::finest_pixels(&t.predict(&a, &b), 64, 64);
+        // Interior columns (the left border has no match in the right view).
+        (d.narrow(3, 8, 48).narrow(2, 4, 56) - d_true).abs().mean(Kind::Float).double_value(&[])
+    };
+    let before = err(&t);
+    for i in 0..250 {
+        let (a, b) = constant_disparity_pair(2, 64, 64, d_true, i as f64 * 0.37);
+        t.train_step(&a, &b, false).unwrap();
+    }
+    let after = err(&t);
+    eprintln!("mean |d - 4 px| before {before:.3}, after {after:.3}");
+    assert!(before > 2.0, "the untrained SMN is far off ({before})");
+    assert!(after < 1.0, "the SMN did not learn the 4 px disparity: mean error {after:.3} px (bound 1.0)");
+}
+
+#[test]
+fn n_steps_equal_half_plus_resume_plus_half() {
+    let _g = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_with(&["train.iterations=6", "train.warmup_iterations=2", "train.checkpoint_every=100"]);
+    let one = tiny_run(&dir.path().join("one"), cfg.clone());
+    let two = dir.path().join("two").join("run");
+    let opts = |resume: bool, max: Option<u64>| xstereo::run::TrainOptions {
+        cfg: cfg.clone(),
+        run_dir: two.clone(),
+        resume,
+        overwrite: false,
+        device: Device::Cpu,
+        seed: 7,
+        quiet: true,
+        max_steps: max,
+    };
+    let half = xstereo::run::train(opts(false, Some(3))).unwrap();
+    assert!(half.ends_with("step-00000003"), "{}", half.display());
+    let end = xstereo::run::train(opts(true, None)).unwrap();
+    assert!(end.ends_with("step-00000006"));
+    let a = checkpoint::resolve(&one).unwrap();
+    for g in ["stn", "disc", "smn", "optim"] {
+        let ta: HashMap<String, Tensor> =
+            Tensor::read_safetensors(a.join(format!("{g}.safetensors"))).unwrap().into_iter().collect();
+        let tb: HashMap<String, Tensor> =
+            Tensor::read_safetensors(end.join(format!("{g}.safetensors"))).unwrap().into_iter().collect();
+        assert_eq!(ta.len(), tb.len());
+        for (k, v) in &ta {
+            let d = max_abs_diff(v, &tb[k]);
+            assert!(d < 1e-5, "{g}/{k} differs by {d} after resume");
+        }
+    }
+    assert_eq!(checkpoint::read_state(&a).unwrap().rng_state, checkpoint::read_state(&end).unwrap().rng_state);
+    // A finished run resumes to nothing.
+    let again = xstereo::run::train(opts(true, None)).unwrap();
+    assert_eq!(again, end);
+    // Starting over in a folder with checkpoints needs --overwrite.
+    let e = format!("{:#}", xstereo::run::train(opts(false, None)).unwrap_err());
+    assert!(e.contains("--resume") && e.contains("--overwrite"), "{e}");
+    // The run folder has what a person looks at.
+    for f in ["config.toml", "metrics.jsonl", "loss_curves.png", "samples/step-00000002.png"] {
+        assert!(two.join(f).exists(), "{f} missing from the run folder");
+    }
+    let metrics = std::fs::read_to_string(two.join("metrics.jsonl")).unwrap();
+    assert_eq!(metrics.lines().count(), 6, "one line per logged step across both processes");
+    assert!(metrics.lines().last().unwrap().contains("\"aux\""));
+}
