@@ -63,19 +63,14 @@ impl Networks {
         g.push(("smn", &self.smn_vs));
         g
     }
-
-    pub fn groups_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)> {
-        let mut g = vec![];
-        if self.stn.is_some() {
-            g.push(("stn", &mut self.stn_vs));
-            g.push(("disc", &mut self.disc_vs));
-        }
-        g.push(("smn", &mut self.smn_vs));
-        g
-    }
 }
 
-/// Number of scalar parameters in a store, optionally only those whose name starts with `prefix`.
+/// Number of scalar parameters in a store under the sub-path `prefix` ("" for all).
 pub fn count_params(vs: &nn::VarStore, prefix: &str) -> i64 {
-    vs.variables().iter().filter(|(k, _)| k.starts_with(prefix)).map(|(_, t)| t.numel() as i64).sum()
+    let under = format!("{prefix}.");
+    vs.variables()
+        .iter()
+        .filter(|(k, _)| prefix.is_empty() || k.starts_with(&under))
+        .map(|(_, t)| t.numel() as i64)
+        .sum()
 }
