@@ -61,7 +61,7 @@ pub fn resolve(dir: &Path) -> Result<PathBuf> {
     if !dir.exists() {
         bail!("checkpoint folder {} does not exist", dir.display());
     }
-    if dir.join(STATE_FILE).exists() || dir.join(CONFIG_FILE).exists() && dir.join(group_file("smn")).exists() {
+    if dir.join(STATE_FILE).exists() || (dir.join(CONFIG_FILE).exists() && dir.join(group_file("smn")).exists()) {
         return Ok(dir.to_path_buf());
     }
     match list(dir).pop() {

@@ -76,6 +76,15 @@ fn check_finite(name: &str, v: f64, step: u64) -> Result<()> {
     Ok(())
 }
 
+/// One descent step of `opt` on `loss`, unless the loss is not finite; returns its value.
+fn descend(opt: &mut Adam, loss: &Tensor, name: &str, step: u64) -> Result<f64> {
+    let v = value(loss);
+    check_finite(name, v, step)?;
+    loss.backward();
+    opt.step();
+    Ok(v)
+}
+
 /// Flips each image of `x` [N,C,H,W] horizontally with probability p.
 fn random_flip(x: &Tensor, p: f64, rng: &mut Rng) -> Tensor {
     if p <= 0.0 {
@@ -242,10 +251,7 @@ impl Trainer {
         let loss_d_a = scores(d_a, &pass.a_in, &pooled_a);
         let loss_d_b = scores(d_b, &pass.b_in, &pooled_b);
         let loss = (loss_d_a + loss_d_b) * self.cfg.loss.lambda_d;
-        let v = value(&loss);
-        check_finite("d", v, self.step)?;
-        loss.backward();
-        opt.step();
+        let v = descend(opt, &loss, "d", self.step)?;
         rep.losses.push(("d", v));
         Ok(())
     }
@@ -266,15 +272,10 @@ impl Trainer {
             rep.losses.push(("g_rec", value(&rec)));
             loss = &loss + rec * l.lambda_r;
         }
-        let v = value(&loss);
-        rep.losses.extend([("g_adv", value(&adv)), ("g_cyc", value(&cyc)), ("g", v)]);
-        let r = check_finite("g", v, self.step);
-        if r.is_ok() {
-            loss.backward();
-            opt.step();
-        }
+        let r = descend(opt, &loss, "g", self.step);
         self.nets.disc_vs.unfreeze();
-        r
+        rep.losses.extend([("g_adv", value(&adv)), ("g_cyc", value(&cyc)), ("g", r?)]);
+        Ok(())
     }
 
     /// Step 3: the SMN on L_SMN, its inputs and supervision the STN's translations of the unflipped
@@ -296,10 +297,7 @@ impl Trainer {
         let disp = self.nets.smn.forward(&x);
         let (sup_l, sup_r) = self.supervision(a, b, fake_nir_l.as_ref(), fake_vis_r.as_ref());
         let sl = losses::smn_loss(&disp, &sup_l, &sup_r, &self.smn_weights());
-        let v = value(&sl.total);
-        check_finite("smn", v, self.step)?;
-        sl.total.backward();
-        self.opt_s.step();
+        let v = descend(&mut self.opt_s, &sl.total, "smn", self.step)?;
         rep.losses.extend([
             ("smn", v),
             ("smn_ap", value(&sl.ap)),
@@ -321,10 +319,7 @@ impl Trainer {
         let opt = self.opt_aux.as_mut().unwrap();
         opt.zero_grad();
         let loss = losses::aux_loss(fb, b, fa, a, &d_l, &d_r, alpha);
-        let v = value(&loss);
-        check_finite("aux", v, self.step)?;
-        loss.backward();
-        opt.step();
+        let v = descend(opt, &loss, "aux", self.step)?;
         rep.losses.push(("aux", v));
         Ok(())
     }
@@ -411,7 +406,8 @@ pub fn predict(nets: &Networks, cfg: &Config, a: &Tensor, b: &Tensor) -> Dispari
     tch::no_grad(|| {
         let x = match (cfg.model.smn_input, nets.stn.as_ref()) {
             (SmnInput::Concat, Some(stn)) => {
-                DispNet::prepare_input(&Tensor::cat(&[a, &stn.to_b(a)], 1), &Tensor::cat(&[&stn.to_a(b), b], 1))
+                let (fake_nir_l, fake_vis_r) = stn.translate_both(a, b);
+                DispNet::prepare_input(&Tensor::cat(&[a, &fake_nir_l], 1), &Tensor::cat(&[&fake_vis_r, b], 1))
             }
             _ => DispNet::prepare_input(a, b),
         };
