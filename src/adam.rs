@@ -4,7 +4,7 @@
 
 use anyhow::{bail, Result};
 use std::collections::HashMap;
-use tch::{nn, Tensor};
+use tch::{nn, Device, Kind, Tensor};
 
 pub struct Adam {
     pub name: String,
@@ -15,52 +15,96 @@ pub struct Adam {
     /// Steps taken (for the bias corrections).
     pub t: u64,
     params: Vec<(String, Tensor)>,
-    m: Vec<Tensor>,
-    v: Vec<Tensor>,
+    /// Offset of each parameter in the flat moment vectors.
+    offsets: Vec<i64>,
+    /// First and second moments of all parameters, each one flat vector: an update is a few
+    /// whole-vector operations instead of a dozen small ones per parameter.
+    m: Tensor,
+    v: Tensor,
 }
 
 impl Adam {
     pub fn new(name: &str, vs: &nn::VarStore, lr: f64, betas: (f64, f64), eps: f64) -> Self {
         let mut params: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
         params.sort_by(|a, b| a.0.cmp(&b.0));
-        let m = params.iter().map(|(_, p)| p.zeros_like()).collect();
-        let v = params.iter().map(|(_, p)| p.zeros_like()).collect();
-        Adam { name: name.to_string(), lr, beta1: betas.0, beta2: betas.1, eps, t: 0, params, m, v }
-    }
-
-    pub fn zero_grad(&mut self) {
-        for (_, p) in self.params.iter_mut() {
-            p.zero_grad();
+        let mut offsets = Vec::with_capacity(params.len());
+        let mut total = 0;
+        for (_, p) in &params {
+            offsets.push(total);
+            total += p.numel() as i64;
         }
+        let (kind, device) = params.first().map(|(_, p)| (p.kind(), p.device())).unwrap_or((Kind::Float, Device::Cpu));
+        let m = Tensor::zeros([total], (kind, device));
+        let v = Tensor::zeros([total], (kind, device));
+        Adam { name: name.to_string(), lr, beta1: betas.0, beta2: betas.1, eps, t: 0, params, offsets, m, v }
     }
 
-    /// One update of every parameter that has a gradient.
-    pub fn step(&mut self) {
+    /// One descent step on `loss`: the gradients of this optimiser's parameters come straight from
+    /// the autograd engine (nothing accumulates in the parameters' `.grad`, so there is nothing to
+    /// zero before the next step), then one update.
+    pub fn minimise(&mut self, loss: &Tensor) {
+        let params: Vec<&Tensor> = self.params.iter().map(|(_, p)| p).collect();
+        let grads = Tensor::run_backward(&[loss], &params, false, false);
+        self.step(&grads);
+    }
+
+    /// Parameter `i`'s slice of a flat vector, in the parameter's shape.
+    fn slice(&self, flat: &Tensor, i: usize) -> Tensor {
+        let p = &self.params[i].1;
+        flat.narrow(0, self.offsets[i], p.numel() as i64).view(p.size().as_slice())
+    }
+
+    /// One update of every parameter from its gradient, `grads` in the order of the parameters (an
+    /// undefined gradient, a parameter the loss does not reach, leaves that parameter alone).
+    pub fn step(&mut self, grads: &[Tensor]) {
+        assert_eq!(grads.len(), self.params.len(), "one gradient per parameter");
         self.t += 1;
         let bc1 = 1.0 - self.beta1.powi(self.t as i32);
         let bc2 = 1.0 - self.beta2.powi(self.t as i32);
         let step_size = self.lr / bc1;
         let bc2_sqrt = bc2.sqrt();
         tch::no_grad(|| {
-            for ((_, p), (m, v)) in self.params.iter_mut().zip(self.m.iter_mut().zip(self.v.iter_mut())) {
-                let g = p.grad();
-                if !g.defined() {
-                    continue;
+            if grads.iter().any(|g| !g.defined()) {
+                // Some parameters have no gradient: update the others one by one.
+                for (i, g) in grads.iter().enumerate() {
+                    if g.defined() {
+                        let (mut m, mut v) = (self.slice(&self.m, i), self.slice(&self.v, i));
+                        let update = self.moments_update(&mut m, &mut v, g, bc2_sqrt, step_size);
+                        let _ = self.params[i].1.g_sub_(&update);
+                    }
                 }
-                let _ = m.g_mul_scalar_(self.beta1).g_add_(&(&g * (1.0 - self.beta1)));
-                let _ = v.g_mul_scalar_(self.beta2).g_add_(&(g.square() * (1.0 - self.beta2)));
-                let denom = v.sqrt() / bc2_sqrt + self.eps;
-                let _ = p.g_sub_(&(&*m / denom * step_size));
+                return;
+            }
+            let flat: Vec<Tensor> = grads.iter().map(|g| g.reshape([-1])).collect();
+            let g = Tensor::cat(&flat, 0);
+            let (mut m, mut v) = (self.m.shallow_clone(), self.v.shallow_clone());
+            let update = self.moments_update(&mut m, &mut v, &g, bc2_sqrt, step_size);
+            for i in 0..self.params.len() {
+                let u = self.slice(&update, i);
+                let _ = self.params[i].1.g_sub_(&u);
             }
         });
+    }
+
+    /// m <- b1 m + (1 - b1) g, v <- b2 v + (1 - b2) g^2, in place; returns the step
+    /// lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps).
+    fn moments_update(&self, m: &mut Tensor, v: &mut Tensor, g: &Tensor, bc2_sqrt: f64, step_size: f64) -> Tensor {
+        let _ = m.lerp_(g, 1.0 - self.beta1);
+        let _ = v.lerp_(&g.square(), 1.0 - self.beta2);
+        let mut denom = v.sqrt();
+        let _ = denom.g_div_scalar_(bc2_sqrt);
+        let _ = denom.g_add_scalar_(self.eps);
+        let mut update = &*m / denom;
+        let _ = update.g_mul_scalar_(step_size);
+        update
     }
 
     /// The moments as named tensors: `<name>.m.<param>` and `<name>.v.<param>`.
     pub fn state(&self) -> Vec<(String, Tensor)> {
         let mut out = Vec::with_capacity(2 * self.params.len());
         for (i, (k, _)) in self.params.iter().enumerate() {
-            out.push((format!("{}.m.{k}", self.name), self.m[i].shallow_clone()));
-            out.push((format!("{}.v.{k}", self.name), self.v[i].shallow_clone()));
+            out.push((format!("{}.m.{k}", self.name), self.slice(&self.m, i)));
+            out.push((format!("{}.v.{k}", self.name), self.slice(&self.v, i)));
         }
         out
     }
@@ -69,7 +113,8 @@ impl Adam {
     pub fn load_state(&mut self, saved: &HashMap<String, Tensor>, t: u64) -> Result<()> {
         tch::no_grad(|| -> Result<()> {
             for (i, (k, p)) in self.params.iter().enumerate() {
-                for (which, dst) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
+                for (which, flat) in [("m", &self.m), ("v", &self.v)] {
+                    let mut dst = self.slice(flat, i);
                     let key = format!("{}.{which}.{k}", self.name);
                     let Some(src) = saved.get(&key) else { bail!("optimiser state has no tensor {key}") };
                     if src.size() != p.size() {

@@ -42,3 +42,30 @@ pub fn set_threads(threads: usize) -> usize {
     }
     tch::get_num_threads() as usize
 }
+
+/// Keeps large freed buffers in the process heap for reuse (glibc only; `XSTEREO_MALLOC=system`
+/// leaves glibc's defaults). libtorch's CPU allocator takes every tensor from `malloc`; glibc serves
+/// blocks over 32 MB with fresh `mmap`s and unmaps them on free, so each large activation of a step is
+/// page-faulted and zeroed by the kernel again. Measured on the paper preset at 512x384 (2 cores): page
+/// faults 6.2 M -> 2.0 M and system time 17 -> 9 s over two iterations and the inference runs, the
+/// iteration 3 % and the inference 7 % faster, peak memory no higher. Call it first, before any tensor.
+pub fn tune_cpu_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        if std::env::var("XSTEREO_MALLOC").is_ok_and(|v| v == "system") {
+            return;
+        }
+        extern "C" {
+            fn mallopt(param: i32, value: i32) -> i32;
+        }
+        const M_TRIM_THRESHOLD: i32 = -1;
+        const M_TOP_PAD: i32 = -2;
+        const M_MMAP_MAX: i32 = -4;
+        // SAFETY: mallopt only changes glibc's allocation policy; called before other threads exist.
+        unsafe {
+            mallopt(M_MMAP_MAX, 0);
+            mallopt(M_TRIM_THRESHOLD, i32::MAX);
+            mallopt(M_TOP_PAD, 256 << 20);
+        }
+    }
+}

@@ -260,6 +260,7 @@ fn write_outputs(
 }
 
 fn main() {
+    device::tune_cpu_allocator();
     let cli = Cli::parse();
     let level = match cli.global.verbose {
         0 => "info",

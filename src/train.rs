@@ -80,8 +80,7 @@ fn check_finite(name: &str, v: f64, step: u64) -> Result<()> {
 fn descend(opt: &mut Adam, loss: &Tensor, name: &str, step: u64) -> Result<f64> {
     let v = value(loss);
     check_finite(name, v, step)?;
-    loss.backward();
-    opt.step();
+    opt.minimise(loss);
     Ok(v)
 }
 
@@ -239,7 +238,6 @@ impl Trainer {
     pub fn step_discriminators(&mut self, pass: &GanPass, rep: &mut StepReport) -> Result<()> {
         let (d_a, d_b) = (self.nets.d_a.as_ref().unwrap(), self.nets.d_b.as_ref().unwrap());
         let opt = self.opt_d.as_mut().unwrap();
-        opt.zero_grad();
         let pooled_a = self.pool_a.query(&pass.out.fake_a.detach(), &mut self.rng);
         let pooled_b = self.pool_b.query(&pass.out.fake_b.detach(), &mut self.rng);
         // Real and fake through each discriminator in one batch (instance norm is per image).
@@ -263,7 +261,6 @@ impl Trainer {
         let out = &pass.out;
         self.nets.disc_vs.freeze();
         let opt = self.opt_g.as_mut().unwrap();
-        opt.zero_grad();
         let adv = losses::lsgan_g(&d_a.forward(&out.fake_a)) + losses::lsgan_g(&d_b.forward(&out.fake_b));
         let cyc = losses::l1(&out.cyc_a, &pass.a_in) + losses::l1(&out.cyc_b, &pass.b_in);
         let mut loss = &adv * l.lambda_a + &cyc * l.lambda_c;
@@ -292,7 +289,6 @@ impl Trainer {
         } else {
             (None, None)
         };
-        self.opt_s.zero_grad();
         let x = self.smn_input(a, b, fake_nir_l.as_ref(), fake_vis_r.as_ref());
         let disp = self.nets.smn.forward(&x);
         let (sup_l, sup_r) = self.supervision(a, b, fake_nir_l.as_ref(), fake_vis_r.as_ref());
@@ -317,7 +313,6 @@ impl Trainer {
         let (d_l, d_r) = (px(smn.disp.left(0)), px(smn.disp.right(0)));
         let alpha = self.cfg.loss.alpha_aux;
         let opt = self.opt_aux.as_mut().unwrap();
-        opt.zero_grad();
         let loss = losses::aux_loss(fb, b, fa, a, &d_l, &d_r, alpha);
         let v = descend(opt, &loss, "aux", self.step)?;
         rep.losses.push(("aux", v));

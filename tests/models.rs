@@ -142,3 +142,33 @@ fn save_build_again_load_gives_the_same_outputs() {
         assert_eq!(max_abs_diff(&a.smn.forward(&xin).scales[0], &b.smn.forward(&xin).scales[0]), 0.0);
     });
 }
+
+#[test]
+fn layer_rewrites_compute_the_same_functions_and_gradients() {
+    use xstereo::models::layers::{instance_norm, lrelu, narrow_conv, prediction_conv};
+    let vs = tch::nn::VarStore::new(Device::Cpu);
+    let x = Tensor::randn([2, 8, 12, 10], (Kind::Double, Device::Cpu)).set_requires_grad(true);
+    let xf = x.detach().to_kind(Kind::Float).set_requires_grad(true);
+    // Leaky ReLU as x * factor against max(x, slope x); gradient slope where x <= 0, 1 elsewhere.
+    let y = lrelu(&x, 0.1);
+    assert!(max_abs_diff(&y, &x.maximum(&(&x * 0.1))) < 1e-12);
+    let g = Tensor::run_backward(&[y.sum(Kind::Double)], &[&x], false, false).remove(0);
+    let want = x.detach().gt(0.0).to_kind(Kind::Double) * 0.9 + 0.1;
+    assert!(max_abs_diff(&g, &want) < 1e-12);
+    // Instance norm (group norm with a group per channel): zero mean, unit variance per image and channel.
+    let n = instance_norm(&x);
+    let mean = n.mean_dim(&[2i64, 3][..], false, Kind::Double);
+    let var = n.var_dim(&[2i64, 3][..], false, false);
+    assert!(mean.abs().max().double_value(&[]) < 1e-9);
+    assert!((var - 1.0).abs().max().double_value(&[]) < 1e-3);
+    // The channels-last head equals the plain convolution, forward and backward.
+    let conv = prediction_conv(vs.root() / "pr", 8);
+    let (a, b) = (narrow_conv(&conv, &xf, 1), conv.forward(&xf));
+    assert_eq!(a.size(), b.size());
+    assert!(max_abs_diff(&a, &b) < 1e-5, "forward differs by {}", max_abs_diff(&a, &b));
+    let ga = Tensor::run_backward(&[(&a * &a).sum(Kind::Float)], &[&xf, &conv.ws], false, false);
+    let gb = Tensor::run_backward(&[(&b * &b).sum(Kind::Float)], &[&xf, &conv.ws], false, false);
+    for (p, q) in ga.iter().zip(gb.iter()) {
+        assert!(max_abs_diff(p, q) < 1e-4, "gradient differs by {}", max_abs_diff(p, q));
+    }
+}

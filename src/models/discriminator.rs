@@ -2,7 +2,7 @@
 //! "The G network and D network followed [Zhu et al. 2017]"). C64 (no norm), C128, C256, C512 (stride 1),
 //! then a 1-channel map of per-patch scores; 4x4 kernels, padding 1, LeakyReLU 0.2, N(0, 0.02) init.
 
-use super::layers::{ch, gauss_conv, instance_norm, lrelu};
+use super::layers::{ch, gauss_conv, instance_norm, lrelu, narrow_conv};
 use tch::nn::{self, Module};
 use tch::Tensor;
 
@@ -34,6 +34,6 @@ impl Module for PatchGan {
         let y = lrelu(&instance_norm(&self.c128.forward(&y)), 0.2);
         let y = lrelu(&instance_norm(&self.c256.forward(&y)), 0.2);
         let y = lrelu(&instance_norm(&self.c512.forward(&y)), 0.2);
-        self.out.forward(&y)
+        narrow_conv(&self.out, &y, 1)
     }
 }

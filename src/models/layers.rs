@@ -70,13 +70,35 @@ pub fn kaiming_upconv(p: nn::Path, cin: i64, cout: i64) -> nn::ConvTranspose2D {
 }
 
 /// Instance normalisation over each channel of each image, no affine parameters, no running stats.
+/// Computed as group normalisation with one group per channel (the same function; libtorch's group-norm
+/// kernels are 15-40 % faster on the CPU than instance norm's batch-norm path, forward and backward).
 pub fn instance_norm(x: &Tensor) -> Tensor {
-    Tensor::instance_norm(x, None::<&Tensor>, None::<&Tensor>, None::<&Tensor>, None::<&Tensor>, true, 0.1, 1e-5, true)
+    let c = x.size()[1];
+    x.group_norm(c, None::<&Tensor>, None::<&Tensor>, 1e-5, true)
 }
 
-/// Leaky ReLU with a chosen slope (tch's `leaky_relu` has the fixed slope 0.01).
+/// Leaky ReLU with a chosen slope (tch's `leaky_relu` has the fixed slope 0.01): x times a factor of 1
+/// where x > 0 and `slope` elsewhere, the factor built without a graph. Its backward is one product,
+/// 4-5x cheaper on the CPU than that of `max(x, slope x)`.
 pub fn lrelu(x: &Tensor, slope: f64) -> Tensor {
-    x.maximum(&(x * slope))
+    let mut factor = x.gt(0.0).to_kind(x.kind());
+    let _ = factor.g_mul_scalar_(1.0 - slope);
+    let _ = factor.g_add_scalar_(slope);
+    x * factor
+}
+
+/// A convolution with few output channels: the decoders' 7x7 -> 3 image heads and the discriminators'
+/// 1-channel score maps. On the CPU it runs in channels-last layout: oneDNN's plain-layout kernels pad
+/// the output channels to a block of 8, and forward + backward of the 7x7 -> 3 head take 14-28 % less
+/// time this way (measured at 128x128 and 512x384, conversions included). Same function. (DispNet's
+/// 3x3 -> 2 heads are left plain: there the layout wins at 1/4 width and loses at full width.)
+/// Stride 1, `padding` zeros on each side (as the layer was built with).
+pub fn narrow_conv(conv: &nn::Conv2D, x: &Tensor, padding: i64) -> Tensor {
+    if x.device() != tch::Device::Cpu {
+        return conv.forward(x);
+    }
+    let cl = |t: &Tensor| t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2]);
+    cl(x).conv2d(&cl(&conv.ws), conv.bs.as_ref(), [1, 1], [padding, padding], [1, 1], 1).contiguous()
 }
 
 /// Channels at a width multiplier: round(c * width), at least 1.

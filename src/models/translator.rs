@@ -6,7 +6,7 @@
 //! The plain CycleGAN of the "STN + SMN" ablation has two full generators G_AB, G_BA (9 residual
 //! blocks, no shared encoder) behind the same interface.
 
-use super::layers::{ch, gauss_conv, gauss_upconv, instance_norm, ResBlock};
+use super::layers::{ch, gauss_conv, gauss_upconv, instance_norm, narrow_conv, ResBlock};
 use crate::config::{ModelConfig, Translator};
 use tch::nn::{self, Module};
 use tch::Tensor;
@@ -73,7 +73,7 @@ impl Module for Decoder {
         }
         y = instance_norm(&self.u1.forward(&y)).relu();
         y = instance_norm(&self.u2.forward(&y)).relu();
-        self.out.forward(&y.reflection_pad2d([3, 3, 3, 3])).tanh()
+        narrow_conv(&self.out, &y.reflection_pad2d([3, 3, 3, 3]), 0).tanh()
     }
 }
 
