@@ -187,16 +187,17 @@ fn a_non_finite_loss_stops_with_the_step_and_term() {
     assert!(t.nets.disc_vs.trainable_variables().iter().all(|v| v.requires_grad()));
 }
 
-/// Adam by the formula of Kingma & Ba, one scalar at a time, in f64 (the VarStore holds f32: 1e-6).
-fn adam_reference(grads: &[f64], p0: f64, lr: f64, b1: f64, b2: f64, eps: f64) -> f64 {
+/// Adam by the formula of Kingma & Ba, one scalar at a time, in f64 (the VarStore holds f32: 1e-6):
+/// the parameter and its first moment after `grads`, the first of them at optimiser step `first_step`.
+fn adam_reference(grads: &[f64], p0: f64, first_step: i32, lr: f64, b1: f64, b2: f64, eps: f64) -> (f64, f64) {
     let (mut p, mut m, mut v) = (p0, 0.0, 0.0);
-    for (t, g) in grads.iter().enumerate() {
-        let t = (t + 1) as i32;
+    for (k, g) in grads.iter().enumerate() {
+        let t = first_step + k as i32;
         m = b1 * m + (1.0 - b1) * g;
         v = b2 * v + (1.0 - b2) * g * g;
         p -= lr * (m / (1.0 - b1.powi(t))) / ((v / (1.0 - b2.powi(t))).sqrt() + eps);
     }
-    p
+    (p, m)
 }
 
 #[test]
@@ -221,19 +222,13 @@ fn adam_follows_the_formula_with_flat_moments_and_skips_parameters_without_gradi
         }
     }
     for i in 0..3 {
-        let want = adam_reference(&[ga[0][i], ga[1][i], ga[2][i]], [0.5, -1.0, 2.0][i], lr, b1, b2, eps);
+        let (want, _) = adam_reference(&[ga[0][i], ga[1][i], ga[2][i]], [0.5, -1.0, 2.0][i], 1, lr, b1, b2, eps);
         assert!((a.double_value(&[i as i64]) - want).abs() < 1e-6, "a[{i}]: {} vs {want}", a.double_value(&[i as i64]));
     }
     // b's moments start at its first gradient (step 2); the bias correction uses the optimiser's step
     // count (torch.optim.Adam counts per parameter; in training every parameter of a step has a
     // gradient from the first step on, so the two agree there).
-    let (mut m, mut v, mut p) = (0.0, 0.0, 3.0);
-    for (k, g) in gb.iter().enumerate() {
-        let t = (k + 2) as i32;
-        m = b1 * m + (1.0 - b1) * g;
-        v = b2 * v + (1.0 - b2) * g * g;
-        p -= lr * (m / (1.0 - b1.powi(t))) / ((v / (1.0 - b2.powi(t))).sqrt() + eps);
-    }
+    let (p, m) = adam_reference(&gb, 3.0, 2, lr, b1, b2, eps);
     assert!((b.double_value(&[0, 0]) - p).abs() < 1e-6, "b: {} vs {p}", b.double_value(&[0, 0]));
     // The saved moments are the flat vectors' slices, in each parameter's shape.
     let state: HashMap<String, Tensor> = opt.state().into_iter().collect();
