@@ -145,7 +145,7 @@ fn save_build_again_load_gives_the_same_outputs() {
 
 #[test]
 fn layer_rewrites_compute_the_same_functions_and_gradients() {
-    use xstereo::models::layers::{instance_norm, lrelu, narrow_conv, prediction_conv};
+    use xstereo::models::layers::{instance_norm, lrelu, prediction_conv, NarrowConv};
     let vs = tch::nn::VarStore::new(Device::Cpu);
     let x = Tensor::randn([2, 8, 12, 10], (Kind::Double, Device::Cpu)).set_requires_grad(true);
     let xf = x.detach().to_kind(Kind::Float).set_requires_grad(true);
@@ -162,8 +162,15 @@ fn layer_rewrites_compute_the_same_functions_and_gradients() {
     assert!(mean.abs().max().double_value(&[]) < 1e-9);
     assert!((var - 1.0).abs().max().double_value(&[]) < 1e-3);
     // The channels-last head equals the plain convolution, forward and backward.
-    let conv = prediction_conv(vs.root() / "pr", 8);
-    let (a, b) = (narrow_conv(&conv, &xf, 1), conv.forward(&xf));
+    // (Weights at DispNet's prediction-layer scale, Kaiming with bias 1, so the outputs are O(1).)
+    let mut head = NarrowConv::new(vs.root() / "head", 8, 2, 3, 1);
+    let pr = prediction_conv(vs.root() / "pr", 8);
+    tch::no_grad(|| {
+        head.conv.ws.copy_(&pr.ws);
+        head.conv.bs.as_mut().unwrap().copy_(pr.bs.as_ref().unwrap());
+    });
+    let conv = &head.conv;
+    let (a, b) = (head.forward(&xf), conv.forward(&xf));
     assert_eq!(a.size(), b.size());
     assert!(max_abs_diff(&a, &b) < 1e-5, "forward differs by {}", max_abs_diff(&a, &b));
     let ga = Tensor::run_backward(&[(&a * &a).sum(Kind::Float)], &[&xf, &conv.ws], false, false);

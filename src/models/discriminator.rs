@@ -2,7 +2,7 @@
 //! "The G network and D network followed [Zhu et al. 2017]"). C64 (no norm), C128, C256, C512 (stride 1),
 //! then a 1-channel map of per-patch scores; 4x4 kernels, padding 1, LeakyReLU 0.2, N(0, 0.02) init.
 
-use super::layers::{ch, gauss_conv, instance_norm, lrelu, narrow_conv};
+use super::layers::{ch, gauss_conv, instance_norm, lrelu, NarrowConv};
 use tch::nn::{self, Module};
 use tch::Tensor;
 
@@ -12,7 +12,7 @@ pub struct PatchGan {
     c128: nn::Conv2D,
     c256: nn::Conv2D,
     c512: nn::Conv2D,
-    out: nn::Conv2D,
+    out: NarrowConv,
 }
 
 impl PatchGan {
@@ -23,7 +23,7 @@ impl PatchGan {
             c128: gauss_conv(&p / "c128", a, b, 4, 2, 1),
             c256: gauss_conv(&p / "c256", b, c, 4, 2, 1),
             c512: gauss_conv(&p / "c512", c, d, 4, 1, 1),
-            out: gauss_conv(&p / "out", d, 1, 4, 1, 1),
+            out: NarrowConv::new(&p / "out", d, 1, 4, 1),
         }
     }
 }
@@ -34,6 +34,6 @@ impl Module for PatchGan {
         let y = lrelu(&instance_norm(&self.c128.forward(&y)), 0.2);
         let y = lrelu(&instance_norm(&self.c256.forward(&y)), 0.2);
         let y = lrelu(&instance_norm(&self.c512.forward(&y)), 0.2);
-        narrow_conv(&self.out, &y, 1)
+        self.out.forward(&y)
     }
 }

@@ -87,18 +87,35 @@ pub fn lrelu(x: &Tensor, slope: f64) -> Tensor {
     x * factor
 }
 
-/// A convolution with few output channels: the decoders' 7x7 -> 3 image heads and the discriminators'
-/// 1-channel score maps. On the CPU it runs in channels-last layout: oneDNN's plain-layout kernels pad
-/// the output channels to a block of 8, and forward + backward of the 7x7 -> 3 head take 14-28 % less
-/// time this way (measured at 128x128 and 512x384, conversions included). Same function. (DispNet's
-/// 3x3 -> 2 heads are left plain: there the layout wins at 1/4 width and loses at full width.)
-/// Stride 1, `padding` zeros on each side (as the layer was built with).
-pub fn narrow_conv(conv: &nn::Conv2D, x: &Tensor, padding: i64) -> Tensor {
-    if x.device() != tch::Device::Cpu {
-        return conv.forward(x);
+/// A stride-1 convolution with few output channels, N(0, 0.02) weights: the decoders' 7x7 -> 3 image
+/// heads and the discriminators' 1-channel score maps. On the CPU it runs in channels-last layout:
+/// oneDNN's plain-layout kernels pad the output channels to a block of 8, and forward + backward of the
+/// 7x7 -> 3 head take 14-28 % less time this way (measured at 128x128 and 512x384, conversions
+/// included). Same function as `conv.forward`. (DispNet's 3x3 -> 2 heads are left plain: there the
+/// layout wins at 1/4 width and loses at full width.) It keeps its padding beside the layer because
+/// tch's `Conv2D` does not expose its configuration.
+#[derive(Debug)]
+pub struct NarrowConv {
+    pub conv: nn::Conv2D,
+    padding: i64,
+}
+
+impl NarrowConv {
+    /// `k` x `k` kernels, stride 1, `padding` zeros on each side.
+    pub fn new(p: nn::Path, cin: i64, cout: i64, k: i64, padding: i64) -> Self {
+        NarrowConv { conv: gauss_conv(p, cin, cout, k, 1, padding), padding }
     }
-    let cl = |t: &Tensor| t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2]);
-    cl(x).conv2d(&cl(&conv.ws), conv.bs.as_ref(), [1, 1], [padding, padding], [1, 1], 1).contiguous()
+}
+
+impl Module for NarrowConv {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        if x.device() != tch::Device::Cpu {
+            return self.conv.forward(x);
+        }
+        let cl = |t: &Tensor| t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2]);
+        let p = self.padding;
+        cl(x).conv2d(&cl(&self.conv.ws), self.conv.bs.as_ref(), [1, 1], [p, p], [1, 1], 1).contiguous()
+    }
 }
 
 /// Channels at a width multiplier: round(c * width), at least 1.

@@ -6,7 +6,7 @@
 //! The plain CycleGAN of the "STN + SMN" ablation has two full generators G_AB, G_BA (9 residual
 //! blocks, no shared encoder) behind the same interface.
 
-use super::layers::{ch, gauss_conv, gauss_upconv, instance_norm, narrow_conv, ResBlock};
+use super::layers::{ch, gauss_conv, gauss_upconv, instance_norm, NarrowConv, ResBlock};
 use crate::config::{ModelConfig, Translator};
 use tch::nn::{self, Module};
 use tch::Tensor;
@@ -50,7 +50,7 @@ pub struct Decoder {
     res: Vec<ResBlock>,
     u1: nn::ConvTranspose2D,
     u2: nn::ConvTranspose2D,
-    out: nn::Conv2D,
+    out: NarrowConv,
 }
 
 impl Decoder {
@@ -60,7 +60,7 @@ impl Decoder {
             res: (0..blocks).map(|i| ResBlock::new(&p / format!("res{i}"), c256)).collect(),
             u1: gauss_upconv(&p / "u128", c256, c128),
             u2: gauss_upconv(&p / "u64", c128, c64),
-            out: gauss_conv(&p / "c7s1", c64, 3, 7, 1, 0),
+            out: NarrowConv::new(&p / "c7s1", c64, 3, 7, 0),
         }
     }
 }
@@ -73,7 +73,7 @@ impl Module for Decoder {
         }
         y = instance_norm(&self.u1.forward(&y)).relu();
         y = instance_norm(&self.u2.forward(&y)).relu();
-        narrow_conv(&self.out, &y.reflection_pad2d([3, 3, 3, 3]), 0).tanh()
+        self.out.forward(&y.reflection_pad2d([3, 3, 3, 3])).tanh()
     }
 }
 
