@@ -179,3 +179,80 @@ pub fn bench_losses(device: Device, n: i64, w: i64, h: i64, iters: usize, thread
         "device": device_name(device),
     })
 }
+
+/// Median seconds of `f`'s forward pass and of its forward + backward (the gradients of `inputs`, of
+/// `sum(y * r)` for a fixed random `r`), over `iters` runs after 2 untimed ones.
+fn time_forward_backward(device: Device, iters: usize, inputs: &[&Tensor], f: &dyn Fn() -> Tensor) -> (f64, f64) {
+    let (mut fwd, mut fb) = (vec![], vec![]);
+    let mut r: Option<Tensor> = None;
+    for i in 0..iters + 2 {
+        let t0 = Instant::now();
+        let y = f();
+        sync(device);
+        let tf = t0.elapsed().as_secs_f64();
+        let r = r.get_or_insert_with(|| tch::no_grad(|| Tensor::randn_like(&y)));
+        let _ = Tensor::run_backward(&[(&y * &*r).sum(Kind::Float)], inputs, false, false);
+        sync(device);
+        if i >= 2 {
+            fwd.push(tf);
+            fb.push(t0.elapsed().as_secs_f64());
+        }
+    }
+    (median(&mut fwd), median(&mut fb))
+}
+
+/// The residual blocks' 3x3 convolution (at H/4 x W/4 with the STN's 256-channel width) and the
+/// decoders' 7x7 -> 3 image head (at H x W with its 64-channel width) at `width` and batch `n`, in each
+/// of their forms: libtorch's convolution, Winograd's row form and tile form (`models::winograd`), and
+/// the head as `layers::NarrowConv` runs it. Median seconds forward and forward + backward.
+pub fn bench_convs(
+    device: Device,
+    n: i64,
+    width: f64,
+    w: i64,
+    h: i64,
+    iters: usize,
+    threads: usize,
+) -> serde_json::Value {
+    use crate::models::layers::{ch, NarrowConv};
+    use crate::models::winograd::{kernel_rows, rows, tiles};
+    use tch::nn::Module;
+    let opts = (Kind::Float, device);
+    let c = ch(256, width);
+    let xp = Tensor::randn([n, c, h / 4 + 2, w / 4 + 2], opts).set_requires_grad(true);
+    let wt = (Tensor::randn([c, c, 3, 3], opts) * 0.02).set_requires_grad(true);
+    let b = Tensor::zeros([c], opts).set_requires_grad(true);
+    let ins = [&xp, &wt];
+    let mut out = serde_json::Map::new();
+    let mut put = |name: &str, (f, fb): (f64, f64)| {
+        out.insert(format!("{name}_forward_s"), serde_json::json!(f));
+        out.insert(format!("{name}_forward_backward_s"), serde_json::json!(fb));
+    };
+    put(
+        "res_conv_libtorch",
+        time_forward_backward(device, iters, &ins, &|| xp.conv2d(&wt, Some(&b), [1, 1], [0, 0], [1, 1], 1)),
+    );
+    if h % 8 == 0 && w % 8 == 0 {
+        put(
+            "res_conv_winograd_rows",
+            time_forward_backward(device, iters, &ins, &|| rows(&xp, &kernel_rows(&wt), Some(&b))),
+        );
+        put(
+            "res_conv_winograd_tiles",
+            time_forward_backward(device, iters, &ins, &|| tiles(&xp, &kernel_rows(&wt), Some(&b))),
+        );
+    }
+    let vs = tch::nn::VarStore::new(device);
+    let c64 = ch(64, width);
+    let head = NarrowConv::new(vs.root() / "head", c64, 3, 7, 0);
+    let x = Tensor::randn([n, c64, h + 6, w + 6], opts).set_requires_grad(true);
+    let ins = [&x, &head.conv.ws];
+    put("head_libtorch", time_forward_backward(device, iters, &ins, &|| head.conv.forward(&x)));
+    put("head_narrow_conv", time_forward_backward(device, iters, &ins, &|| head.forward(&x)));
+    out.insert("res_conv_channels".into(), serde_json::json!(c));
+    out.insert("size".into(), serde_json::json!(format!("{w}x{h}")));
+    out.insert("batch".into(), serde_json::json!(n));
+    out.insert("threads".into(), serde_json::json!(threads));
+    out.insert("device".into(), serde_json::json!(device_name(device)));
+    serde_json::Value::Object(out)
+}

@@ -161,7 +161,8 @@ enum Cmd {
         /// Input size WxH (sets data.width/height, no crop).
         #[arg(long)]
         size: Option<String>,
-        /// train (the four steps and inference) or losses (warper and SMN loss).
+        /// train (the four steps and inference), losses (warper and SMN loss) or convs (the residual
+        /// blocks' convolution and the image head in each of their forms).
         #[arg(long, default_value = "train")]
         what: String,
         /// Timed iterations.
@@ -470,7 +471,12 @@ fn run_cli(cli: Cli) -> Result<()> {
                     let (w, h) = size.as_deref().map(parse_size).transpose()?.unwrap_or((512, 384));
                     bench::bench_losses(d, c.train.batch as i64, w as i64, h as i64, iters, threads)
                 }
-                w => bail!("bench --what {w}: expected train or losses"),
+                "convs" => {
+                    let (w, h) = size.as_deref().map(parse_size).transpose()?.unwrap_or((512, 384));
+                    let n = c.train.batch as i64;
+                    bench::bench_convs(d, n, c.model.stn_width, w as i64, h as i64, iters, threads)
+                }
+                w => bail!("bench --what {w}: expected train, losses or convs"),
             };
             println!("{v}");
         }

@@ -123,3 +123,34 @@ fn sigterm_finishes_the_step_writes_a_checkpoint_and_resume_continues() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(xstereo::checkpoint::list(&run).last().unwrap().0, step + 2);
 }
+
+#[test]
+fn bench_prints_one_json_line_with_its_figures() {
+    let cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny.toml");
+    let common =
+        ["--config", cfg, "--size", "64x64", "--iters", "1", "--warmup", "1", "--device", "cpu", "--threads", "1"];
+    let run = |what: &str| {
+        let o = xstereo(&[&["bench", "--what", what][..], &common[..]].concat());
+        assert!(o.status.success(), "bench --what {what}: {}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("one JSON line");
+        v
+    };
+    let v = run("train");
+    for key in ["iteration_s", "infer_s", "data_wait_s", "peak_rss_mb"] {
+        assert!(v[key].as_f64().is_some_and(|x| x >= 0.0 && x.is_finite()), "train: {key} in {v}");
+    }
+    for step in ["d", "g", "smn", "aux"] {
+        assert!(v["steps_s"][step].as_f64().is_some_and(|x| x > 0.0), "train: step {step} in {v}");
+    }
+    assert_eq!(v["size"], "64x64");
+    let v = run("convs");
+    for form in
+        ["res_conv_libtorch", "res_conv_winograd_rows", "res_conv_winograd_tiles", "head_libtorch", "head_narrow_conv"]
+    {
+        let (f, fb) = (v[format!("{form}_forward_s")].as_f64(), v[format!("{form}_forward_backward_s")].as_f64());
+        assert!(f.is_some_and(|f| f > 0.0) && fb >= f, "convs: {form} in {v}");
+    }
+    let o = xstereo(&[&["bench", "--what", "nothing"][..], &common[..]].concat());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("nothing") && !e.contains("panicked"), "{e}");
+}

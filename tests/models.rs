@@ -145,7 +145,7 @@ fn save_build_again_load_gives_the_same_outputs() {
 
 #[test]
 fn layer_rewrites_compute_the_same_functions_and_gradients() {
-    use xstereo::models::layers::{instance_norm, lrelu, prediction_conv, NarrowConv};
+    use xstereo::models::layers::{instance_norm, lrelu, relu_keeping_mask, NarrowConv};
     let vs = tch::nn::VarStore::new(Device::Cpu);
     let x = Tensor::randn([2, 8, 12, 10], (Kind::Double, Device::Cpu)).set_requires_grad(true);
     let xf = x.detach().to_kind(Kind::Float).set_requires_grad(true);
@@ -155,27 +155,91 @@ fn layer_rewrites_compute_the_same_functions_and_gradients() {
     let g = Tensor::run_backward(&[y.sum(Kind::Double)], &[&x], false, false).remove(0);
     let want = x.detach().gt(0.0).to_kind(Kind::Double) * 0.9 + 0.1;
     assert!(max_abs_diff(&g, &want) < 1e-12);
+    // ReLU keeping a mask: the same values and gradient as ReLU.
+    let (r, want) = (relu_keeping_mask(&x), x.relu());
+    assert_eq!(max_abs_diff(&r, &want), 0.0);
+    let (gr, gw) = (
+        &Tensor::run_backward(&[r.sum(Kind::Double)], &[&x], false, false)[0],
+        &Tensor::run_backward(&[want.sum(Kind::Double)], &[&x], false, false)[0],
+    );
+    assert_eq!(max_abs_diff(gr, gw), 0.0);
     // Instance norm (group norm with a group per channel): zero mean, unit variance per image and channel.
     let n = instance_norm(&x);
     let mean = n.mean_dim(&[2i64, 3][..], false, Kind::Double);
     let var = n.var_dim(&[2i64, 3][..], false, false);
     assert!(mean.abs().max().double_value(&[]) < 1e-9);
     assert!((var - 1.0).abs().max().double_value(&[]) < 1e-3);
-    // The channels-last head equals the plain convolution, forward and backward.
-    // (Weights at DispNet's prediction-layer scale, Kaiming with bias 1, so the outputs are O(1).)
-    let mut head = NarrowConv::new(vs.root() / "head", 8, 2, 3, 1);
-    let pr = prediction_conv(vs.root() / "pr", 8);
-    tch::no_grad(|| {
-        head.conv.ws.copy_(&pr.ws);
-        head.conv.bs.as_mut().unwrap().copy_(pr.bs.as_ref().unwrap());
-    });
-    let conv = &head.conv;
-    let (a, b) = (head.forward(&xf), conv.forward(&xf));
-    assert_eq!(a.size(), b.size());
-    assert!(max_abs_diff(&a, &b) < 1e-5, "forward differs by {}", max_abs_diff(&a, &b));
-    let ga = Tensor::run_backward(&[(&a * &a).sum(Kind::Float)], &[&xf, &conv.ws], false, false);
-    let gb = Tensor::run_backward(&[(&b * &b).sum(Kind::Float)], &[&xf, &conv.ws], false, false);
-    for (p, q) in ga.iter().zip(gb.iter()) {
-        assert!(max_abs_diff(p, q) < 1e-4, "gradient differs by {}", max_abs_diff(p, q));
+    // The head (a transposed convolution on the CPU) equals the plain convolution, forward and backward,
+    // at the shapes of DispNet-like, decoder and discriminator heads. (Weights at DispNet's
+    // prediction-layer scale, Kaiming with bias 1, so the outputs are O(1).)
+    for (i, (cin, cout, k, pad)) in [(8, 2, 3, 1), (8, 3, 7, 0), (8, 1, 4, 1)].into_iter().enumerate() {
+        let mut head = NarrowConv::new(vs.root() / format!("head{i}"), cin, cout, k, pad);
+        tch::no_grad(|| {
+            let stdev = (2.0 / (cin * k * k) as f64).sqrt();
+            head.conv.ws.copy_(&(Tensor::randn_like(&head.conv.ws) * stdev));
+            let _ = head.conv.bs.as_mut().unwrap().fill_(1.0);
+        });
+        let conv = &head.conv;
+        let (a, b) = (head.forward(&xf), conv.forward(&xf));
+        assert_eq!(a.size(), b.size(), "head {cin}->{cout} {k}x{k} padding {pad}");
+        assert!(max_abs_diff(&a, &b) < 1e-5, "forward differs by {}", max_abs_diff(&a, &b));
+        let ga = Tensor::run_backward(&[(&a * &a).sum(Kind::Float)], &[&xf, &conv.ws], false, false);
+        let gb = Tensor::run_backward(&[(&b * &b).sum(Kind::Float)], &[&xf, &conv.ws], false, false);
+        for (p, q) in ga.iter().zip(gb.iter()) {
+            assert!(max_abs_diff(p, q) < 1e-4, "gradient differs by {}", max_abs_diff(p, q));
+        }
+    }
+}
+
+/// Gradients of `sum(y * weight)` with respect to `inputs`.
+fn grads(y: &Tensor, weight: &Tensor, inputs: &[&Tensor]) -> Vec<Tensor> {
+    Tensor::run_backward(&[(y * weight).sum(y.kind())], inputs, false, false)
+}
+
+#[test]
+fn winograd_forms_compute_the_same_convolution_and_gradients() {
+    use xstereo::models::winograd::{conv3x3, kernel_rows, rows, tiles};
+    let d = (Kind::Double, Device::Cpu);
+    // Both forms against libtorch's convolution in double precision: forward and the gradients of the
+    // input, the kernels and the bias, at batch 1 and 2, non-square, channels in != out.
+    for (n, ci, co, h, w) in [(1, 3, 5, 4, 6), (2, 6, 4, 8, 10)] {
+        let xp = Tensor::randn([n, ci, h + 2, w + 2], d).set_requires_grad(true);
+        let wt = Tensor::randn([co, ci, 3, 3], d).set_requires_grad(true);
+        let b = Tensor::randn([co], d).set_requires_grad(true);
+        let want = xp.conv2d(&wt, Some(&b), [1, 1], [0, 0], [1, 1], 1);
+        let weight = Tensor::randn_like(&want);
+        let want_g = grads(&want, &weight, &[&xp, &wt, &b]);
+        for (name, y) in
+            [("rows", rows(&xp, &kernel_rows(&wt), Some(&b))), ("tiles", tiles(&xp, &kernel_rows(&wt), Some(&b)))]
+        {
+            assert_eq!(y.size(), want.size(), "{name}");
+            assert!(max_abs_diff(&y, &want) < 1e-10, "{name} forward differs by {}", max_abs_diff(&y, &want));
+            for (g, wg) in grads(&y, &weight, &[&xp, &wt, &b]).iter().zip(&want_g) {
+                assert!(max_abs_diff(g, wg) < 1e-10, "{name} gradient differs by {}", max_abs_diff(g, wg));
+            }
+        }
+    }
+    // conv3x3 picks: the plain convolution for few channels or an odd size (bit for bit), the tile form
+    // where no graph is recorded and the row form where one is (each bit for bit, and equal to the plain
+    // convolution up to float rounding).
+    let f = (Kind::Float, Device::Cpu);
+    let wt = (Tensor::randn([128, 128, 3, 3], f) * 0.03).set_requires_grad(true);
+    let b = Tensor::randn([128], f).set_requires_grad(true);
+    for (c, h, w) in [(16, 32, 32), (128, 31, 32)] {
+        let xp = Tensor::randn([1, c, h + 2, w + 2], f);
+        let wc = wt.narrow(1, 0, c);
+        let plain = xp.conv2d(&wc, Some(&b), [1, 1], [0, 0], [1, 1], 1);
+        assert_eq!(max_abs_diff(&conv3x3(&xp, &wc, Some(&b)), &plain), 0.0, "{c} channels, {h}x{w}");
+    }
+    let xp = Tensor::randn([1, 128, 34, 34], f);
+    let plain = xp.conv2d(&wt, Some(&b), [1, 1], [0, 0], [1, 1], 1);
+    let scale = plain.abs().max().double_value(&[]);
+    let with_graph = conv3x3(&xp, &wt, Some(&b));
+    assert!(with_graph.requires_grad());
+    assert_eq!(max_abs_diff(&with_graph, &rows(&xp, &kernel_rows(&wt), Some(&b))), 0.0);
+    let frozen = tch::no_grad(|| conv3x3(&xp, &wt, Some(&b)));
+    assert_eq!(max_abs_diff(&frozen, &tch::no_grad(|| tiles(&xp, &kernel_rows(&wt), Some(&b)))), 0.0);
+    for y in [&with_graph, &frozen] {
+        assert!(max_abs_diff(y, &plain) < 1e-5 * scale, "differs by {} at scale {scale}", max_abs_diff(y, &plain));
     }
 }

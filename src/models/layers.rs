@@ -1,6 +1,7 @@
 //! Building blocks shared by the networks: convolutions with the paper's initialisations, instance
 //! normalisation without affine parameters (as CycleGAN), the CycleGAN residual block, leaky ReLU.
 
+use super::winograd;
 use tch::nn::{self, Init, Module};
 use tch::Tensor;
 
@@ -88,12 +89,13 @@ pub fn lrelu(x: &Tensor, slope: f64) -> Tensor {
 }
 
 /// A stride-1 convolution with few output channels, N(0, 0.02) weights: the decoders' 7x7 -> 3 image
-/// heads and the discriminators' 1-channel score maps. On the CPU it runs in channels-last layout:
-/// oneDNN's plain-layout kernels pad the output channels to a block of 8, and forward + backward of the
-/// 7x7 -> 3 head take 14-28 % less time this way (measured at 128x128 and 512x384, conversions
-/// included). Same function as `conv.forward`. (DispNet's 3x3 -> 2 heads are left plain: there the
-/// layout wins at 1/4 width and loses at full width.) It keeps its padding beside the layer because
-/// tch's `Conv2D` does not expose its configuration.
+/// heads and the discriminators' 1-channel score maps. On the CPU it runs as the transposed
+/// convolution with the flipped kernel (conv2d(x, w, padding p) = conv_transpose2d(x, flip(w)^T,
+/// padding k - 1 - p)): oneDNN's direct kernels pad the output channels to a block of 8, and its
+/// transposed ones do not, so forward + backward of the 7x7 -> 3 head at 512x384 take 0.28 s instead
+/// of 0.49 s (plain) or 0.39 s (channels-last, which we used before). The same function as
+/// `conv.forward` (tested). It keeps its padding beside the layer because tch's `Conv2D` does not
+/// expose its configuration.
 #[derive(Debug)]
 pub struct NarrowConv {
     pub conv: nn::Conv2D,
@@ -101,8 +103,9 @@ pub struct NarrowConv {
 }
 
 impl NarrowConv {
-    /// `k` x `k` kernels, stride 1, `padding` zeros on each side.
+    /// `k` x `k` kernels, stride 1, `padding` zeros on each side (at most k - 1).
     pub fn new(p: nn::Path, cin: i64, cout: i64, k: i64, padding: i64) -> Self {
+        assert!(padding < k, "NarrowConv: padding below the kernel size");
         NarrowConv { conv: gauss_conv(p, cin, cout, k, 1, padding), padding }
     }
 }
@@ -112,10 +115,18 @@ impl Module for NarrowConv {
         if x.device() != tch::Device::Cpu {
             return self.conv.forward(x);
         }
-        let cl = |t: &Tensor| t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2]);
-        let p = self.padding;
-        cl(x).conv2d(&cl(&self.conv.ws), self.conv.bs.as_ref(), [1, 1], [p, p], [1, 1], 1).contiguous()
+        let ws = &self.conv.ws;
+        let q = ws.size()[2] - 1 - self.padding;
+        let flipped = ws.flip([2, 3]).transpose(0, 1);
+        x.conv_transpose2d(&flipped, self.conv.bs.as_ref(), [1, 1], [q, q], [0, 0], 1, [1, 1])
     }
+}
+
+/// ReLU whose backward pass keeps a one-byte mask of the positive inputs instead of its four-byte
+/// output (the same function and gradient). For a tensor that nothing else keeps, such as the input of
+/// a Winograd convolution, which keeps its transformed input instead.
+pub fn relu_keeping_mask(x: &Tensor) -> Tensor {
+    x.masked_fill(&x.le(0.0), 0.0)
 }
 
 /// Channels at a width multiplier: round(c * width), at least 1.
@@ -137,9 +148,17 @@ impl ResBlock {
 }
 
 impl Module for ResBlock {
+    /// The convolutions go through `winograd::conv3x3` (Winograd's form where it is the faster one,
+    /// libtorch's otherwise; the same function). The padding comes before the ReLU (the same values:
+    /// both act element by element): on libtorch's path the ReLU and the second convolution then keep one
+    /// tensor for the backward pass instead of two; before a Winograd convolution, which keeps its
+    /// transformed input, the ReLU of a recorded graph keeps only a mask.
     fn forward(&self, x: &Tensor) -> Tensor {
-        let y = instance_norm(&self.conv1.forward(&x.reflection_pad2d([1, 1, 1, 1]))).relu();
-        let y = instance_norm(&self.conv2.forward(&y.reflection_pad2d([1, 1, 1, 1])));
+        let pad = |t: &Tensor| t.reflection_pad2d([1, 1, 1, 1]);
+        let conv = |c: &nn::Conv2D, xp: &Tensor| winograd::conv3x3(xp, &c.ws, c.bs.as_ref());
+        let y = pad(&instance_norm(&conv(&self.conv1, &pad(x))));
+        let y = if y.requires_grad() && winograd::suits(&y) { relu_keeping_mask(&y) } else { y.relu() };
+        let y = instance_norm(&conv(&self.conv2, &y));
         x + y
     }
 }

@@ -6,6 +6,7 @@ pub mod discriminator;
 pub mod dispnet;
 pub mod layers;
 pub mod translator;
+pub mod winograd;
 
 pub use discriminator::PatchGan;
 pub use dispnet::{DispNet, Disparities};

@@ -72,8 +72,9 @@ impl Module for Decoder {
             y = r.forward(&y);
         }
         y = instance_norm(&self.u1.forward(&y)).relu();
-        y = instance_norm(&self.u2.forward(&y)).relu();
-        self.out.forward(&y.reflection_pad2d([3, 3, 3, 3])).tanh()
+        // Padding before the ReLU (the same values), so that the ReLU and the head keep one tensor.
+        y = instance_norm(&self.u2.forward(&y)).reflection_pad2d([3, 3, 3, 3]).relu();
+        self.out.forward(&y).tanh()
     }
 }
 
