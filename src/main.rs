@@ -465,17 +465,13 @@ fn run_cli(cli: Cli) -> Result<()> {
             }
             let c = load_config(&cfg, &extra)?;
             let d = dev()?;
+            // The layer benchmarks' size: --size, or the paper's 512x384.
+            let (w, h) = size.as_deref().map(parse_size).transpose()?.unwrap_or((512, 384));
+            let (w, h, n) = (w as i64, h as i64, c.train.batch as i64);
             let v = match what.as_str() {
                 "train" => bench::bench_train(&c, d, g.seed, warmup, iters, threads)?,
-                "losses" => {
-                    let (w, h) = size.as_deref().map(parse_size).transpose()?.unwrap_or((512, 384));
-                    bench::bench_losses(d, c.train.batch as i64, w as i64, h as i64, iters, threads)
-                }
-                "convs" => {
-                    let (w, h) = size.as_deref().map(parse_size).transpose()?.unwrap_or((512, 384));
-                    let n = c.train.batch as i64;
-                    bench::bench_convs(d, n, c.model.stn_width, w as i64, h as i64, iters, threads)
-                }
+                "losses" => bench::bench_losses(d, n, w, h, iters, threads),
+                "convs" => bench::bench_convs(d, n, c.model.stn_width, w, h, iters, threads),
                 w => bail!("bench --what {w}: expected train, losses or convs"),
             };
             println!("{v}");

@@ -93,8 +93,8 @@ pub fn lrelu(x: &Tensor, slope: f64) -> Tensor {
 /// convolution with the flipped kernel (conv2d(x, w, padding p) = conv_transpose2d(x, flip(w)^T,
 /// padding k - 1 - p)): oneDNN's direct kernels pad the output channels to a block of 8, and its
 /// transposed ones do not, so forward + backward of the 7x7 -> 3 head at 512x384 take 0.27 s instead
-/// of 0.48 s (plain) or 0.39 s (channels-last, which we used before; `bench --what convs`). The same function as
-/// `conv.forward` (tested). It keeps its padding beside the layer because tch's `Conv2D` does not
+/// of 0.48 s (plain; `bench --what convs`) or 0.39 s (channels-last, which we used before). The same
+/// function as `conv.forward` (tested). It keeps its padding beside the layer because tch's `Conv2D` does not
 /// expose its configuration.
 #[derive(Debug)]
 pub struct NarrowConv {

@@ -54,11 +54,15 @@ pub fn conv3x3(xp: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
     }
 }
 
+/// G as a [4, 3] tensor on `like`'s device, of its kind.
+fn g_matrix(like: &Tensor) -> Tensor {
+    Tensor::from_slice(G.as_flattened()).view([4, 3]).to(like.device()).to_kind(like.kind())
+}
+
 /// G g for every kernel, down its rows: [4, Co, Ci, 3] (transformed row position first).
 pub fn kernel_rows(w: &Tensor) -> Tensor {
     let s = w.size();
-    let g = Tensor::from_slice(G.as_flattened()).view([4, 3]).to(w.device()).to_kind(w.kind());
-    g.mm(&w.permute([2, 0, 1, 3]).reshape([3, -1])).view([4, s[0], s[1], 3])
+    g_matrix(w).mm(&w.permute([2, 0, 1, 3]).reshape([3, -1])).view([4, s[0], s[1], 3])
 }
 
 /// The even and odd halves of `x` along `dim` (of even size), each shifted by 0 and by 1: the rows (or
@@ -110,8 +114,7 @@ pub fn tiles(xp: &Tensor, g_rows: &Tensor, b: Option<&Tensor>) -> Tensor {
     let (th, tw) = (h / 2, wd / 2);
     let co = g_rows.size()[1];
     // U = G g G^T: [16, Co, Ci], position (r, c) at 4r + c.
-    let g = Tensor::from_slice(G.as_flattened()).view([4, 3]).to(xp.device()).to_kind(xp.kind());
-    let u = g_rows.matmul(&g.tr()).permute([0, 3, 1, 2]).reshape([16, co, ci]);
+    let u = g_rows.matmul(&g_matrix(g_rows).tr()).permute([0, 3, 1, 2]).reshape([16, co, ci]);
     // V: 16 x [Ci, N, th, tw], channels before the batch (a transposed view; the stack writes V in that
     // order), so that the products over channels are plain matrix products for any batch.
     let xt = xp.transpose(0, 1);
@@ -121,9 +124,9 @@ pub fn tiles(xp: &Tensor, g_rows: &Tensor, b: Option<&Tensor>) -> Tensor {
     }
     let v = Tensor::stack(&v, 0).reshape([16, ci, n * th * tw]);
     let m = u.matmul(&v).view([16, co, n, th, tw]);
-    let m: Vec<Tensor> = m.unbind(0).iter().map(|t| t.transpose(0, 1)).collect(); // [N, Co, th, tw]
-                                                                                  // A^T over the row position r for each column position c, then over c; the 2x2 outputs of each
-                                                                                  // tile interleaved back into [N, Co, H, W].
+    // [N, Co, th, tw] each. A^T over the row position r for each column position c, then over c; the
+    // 2x2 outputs of each tile interleaved back into [N, Co, H, W].
+    let m: Vec<Tensor> = m.unbind(0).iter().map(|t| t.transpose(0, 1)).collect();
     let over_r: Vec<[Tensor; 2]> =
         (0..4).map(|c| output_transform([&m[c], &m[4 + c], &m[8 + c], &m[12 + c]])).collect();
     let out_rows: Vec<Tensor> = (0..2)
