@@ -2,8 +2,8 @@
 """OpenCV StereoSGBM baseline on folder-layout scenes (left.png, right.png, disp.pfm).
 
 5x5 blocks, the disparity range from each scene's ground truth (rounded up to 16), invalid pixels
-filled from the left neighbour (holes filled), then RMSE, EPE and bad-2 on pixels with ground truth.
-Prints one JSON object: {scene: {rmse, epe, bad2}, "mean": {...}}.
+filled from the left neighbour (holes filled), then RMSE, EPE, bad-2 and bad-3 on pixels with ground truth.
+Prints one JSON object: {scene: {rmse, epe, bad2, bad3}, "mean": {...}}.
 """
 import json, sys
 from pathlib import Path
@@ -52,8 +52,9 @@ def main(root):
         valid = np.isfinite(gt)
         d = sgbm(l, r, gt[valid].max())
         e = np.abs(d[valid] - gt[valid])
-        out[s.name] = {"rmse": float(np.sqrt((e**2).mean())), "epe": float(e.mean()), "bad2": float(100 * (e > 2).mean())}
-    keys = ["rmse", "epe", "bad2"]
+        out[s.name] = {"rmse": float(np.sqrt((e**2).mean())), "epe": float(e.mean()),
+                       "bad2": float(100 * (e > 2).mean()), "bad3": float(100 * (e > 3).mean())}
+    keys = ["rmse", "epe", "bad2", "bad3"]
     out["mean"] = {k: float(np.mean([v[k] for n, v in out.items()])) for k in keys}
     print(json.dumps(out))
 

@@ -5,8 +5,10 @@
 use crate::config::{Config, DataFormat};
 use crate::data::folder::FolderSource;
 use crate::data::pitts::PittsSource;
+use crate::data::RawPair;
 use crate::eval::{eval_dense, eval_pitts};
 use crate::infer::Model;
+use crate::io::Pfm;
 use crate::run::{train, TrainOptions};
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
@@ -66,11 +68,18 @@ pub fn ablate(o: &AblateOptions) -> Result<Vec<RowResult>> {
             seed: o.seed,
             quiet: o.quiet,
             max_steps: None,
+            init: None,
         })?;
-        let model = Model::load(&ckpt, o.device)?;
+        // The best checkpoint by validation where the config validates, else the last.
+        let best = run_dir.join(crate::run::BEST_DIR);
+        let model = Model::load(if best.exists() { &best } else { &ckpt }, o.device)?;
         let values = evaluate(&model, &o.eval_data, o.eval_format)?;
         std::fs::write(run_dir.join("eval.json"), serde_json::to_string_pretty(&values)?)?;
         results.push(RowResult { name: name.into(), label: label.into(), values });
+    }
+    if o.eval_format == DataFormat::Folder {
+        let eta = Config::load(o.base.as_deref(), &[] as &[&Path], &o.sets)?.model.eta;
+        results.extend(constant_rows(&o.eval_data, eta)?);
     }
     write_tables(&o.out, &results)?;
     Ok(results)
@@ -87,22 +96,55 @@ pub fn evaluate(model: &Model, data: &Path, format: DataFormat) -> Result<Vec<(S
             v.push(("s/pair".into(), r.seconds_per_pair));
             Ok(v)
         }
-        DataFormat::Folder => {
-            let src = FolderSource::open(data)?;
-            let r = eval_dense(&src, |p| model.disparity_pair(p), || {})?;
-            let mut v = vec![];
-            for (n, m) in &r.scenes {
-                v.push((format!("{n} RMSE"), m.rmse));
-                v.push((format!("{n} bad-2"), m.bad2));
-            }
-            v.push(("mean RMSE".into(), r.mean.rmse));
-            v.push(("mean EPE".into(), r.mean.epe));
-            v.push(("mean bad-2".into(), r.mean.bad2));
-            v.push(("s/pair".into(), r.seconds_per_pair));
-            Ok(v)
-        }
+        DataFormat::Folder => evaluate_dense(data, |p| model.disparity_pair(p)),
         f => bail!("ablate: evaluation data in format {f:?} is not supported (use folder or pittsstereo)"),
     }
+}
+
+/// Dense evaluation of any predictor on the folder layout at `data`: per-scene RMSE and bad-2, mean
+/// RMSE, EPE, bad-2 and bad-3, seconds per pair.
+pub fn evaluate_dense(data: &Path, predict: impl FnMut(&RawPair) -> Result<Pfm>) -> Result<Vec<(String, f64)>> {
+    let src = FolderSource::open(data)?;
+    let r = eval_dense(&src, predict, || {})?;
+    let mut v = vec![];
+    for (n, m) in &r.scenes {
+        v.push((format!("{n} RMSE"), m.rmse));
+        v.push((format!("{n} bad-2"), m.bad2));
+    }
+    v.push(("mean RMSE".into(), r.mean.rmse));
+    v.push(("mean EPE".into(), r.mean.epe));
+    v.push(("mean bad-2".into(), r.mean.bad2));
+    v.push(("mean bad-3".into(), r.mean.bad3));
+    v.push(("s/pair".into(), r.seconds_per_pair));
+    Ok(v)
+}
+
+/// The two constants every learned row must beat, on dense ground truth: the untrained network's
+/// output (eta of the width everywhere: raw predictions start at their bias of 1) and each scene's mean
+/// true disparity (an oracle: it reads the ground truth). A row that does not beat the oracle is not
+/// matching.
+pub fn constant_rows(data: &Path, eta: f64) -> Result<Vec<RowResult>> {
+    let untrained = evaluate_dense(data, |p| {
+        Ok(Pfm::grey(p.left.w, p.left.h, vec![(eta * p.left.w as f64) as f32; p.left.w * p.left.h]))
+    })?;
+    let oracle = evaluate_dense(data, |p| {
+        let gt = p.disp.as_ref().expect("evaluated pairs have ground truth");
+        let finite: Vec<f64> = gt.data.iter().filter(|v| v.is_finite()).map(|&v| v as f64).collect();
+        let mean = finite.iter().sum::<f64>() / finite.len().max(1) as f64;
+        Ok(Pfm::grey(gt.w, gt.h, vec![mean as f32; gt.w * gt.h]))
+    })?;
+    Ok(vec![
+        RowResult {
+            name: "const_untrained".into(),
+            label: "constant: untrained network (eta W)".into(),
+            values: untrained,
+        },
+        RowResult {
+            name: "const_oracle".into(),
+            label: "constant: mean true disparity (oracle)".into(),
+            values: oracle,
+        },
+    ])
 }
 
 pub fn write_tables(out: &Path, rows: &[RowResult]) -> Result<()> {
@@ -111,16 +153,25 @@ pub fn write_tables(out: &Path, rows: &[RowResult]) -> Result<()> {
     };
     let cols: Vec<&String> = first.values.iter().map(|v| &v.0).collect();
     let mut md = format!(
-        "| Method | {} |\n|---|{}\n",
+        "| Method | {} | matching |\n|---|{}---|\n",
         cols.iter().map(|c| c.as_str()).collect::<Vec<_>>().join(" | "),
         "---|".repeat(cols.len())
     );
-    let mut csv = format!("row,method,{}\n", cols.iter().map(|c| c.replace(',', ";")).collect::<Vec<_>>().join(","));
+    let mut csv =
+        format!("row,method,{},matching\n", cols.iter().map(|c| c.replace(',', ";")).collect::<Vec<_>>().join(","));
+    let epe = |r: &RowResult| r.values.iter().find(|v| v.0 == "mean EPE").map(|v| v.1);
+    let oracle = rows.iter().find(|r| r.name == "const_oracle").and_then(epe);
     for r in rows {
         let vals: Vec<String> =
             r.values.iter().map(|v| if v.1.is_nan() { "-".into() } else { format!("{:.3}", v.1) }).collect();
-        md.push_str(&format!("| {} | {} |\n", r.label, vals.join(" | ")));
-        csv.push_str(&format!("{},{},{}\n", r.name, r.label, vals.join(",")));
+        let matching = match (oracle, epe(r), r.name.starts_with("const_")) {
+            (_, _, true) => "-",
+            (Some(o), Some(e), false) if e < o => "yes",
+            (Some(_), Some(_), false) => "no (not under the oracle constant's EPE)",
+            _ => "-",
+        };
+        md.push_str(&format!("| {} | {} | {matching} |\n", r.label, vals.join(" | ")));
+        csv.push_str(&format!("{},{},{},{}\n", r.name, r.label, vals.join(","), matching.split(' ').next().unwrap()));
     }
     std::fs::create_dir_all(out)?;
     std::fs::write(out.join("ablation.md"), &md)

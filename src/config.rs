@@ -54,6 +54,30 @@ pub enum DataFormat {
     Pittsstereo,
 }
 
+/// Where validation pairs come from (`data.val`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ValFormat {
+    /// No validation.
+    None,
+    /// `data.val_count` procedural scenes of seed `data.val_seed` (unseen when it differs from the training seed).
+    Procedural,
+    /// A folder layout with `disp.pfm` at `data.val_root`.
+    Folder,
+    /// A list file with ground truth at `data.val_root`.
+    List,
+    /// A PittsStereo-RGBNIR tree with Keypoint files at `data.val_root` (its test collections).
+    Pittsstereo,
+}
+
+/// The spectrum of the right view of procedural scenes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Spectrum {
+    Nir,
+    Vis,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
@@ -71,6 +95,9 @@ pub struct ModelConfig {
     /// Scaling of the SMN's raw predictions (eta).
     pub eta: f64,
     pub smn_input: SmnInput,
+    /// G_B (and G_AB) output one NIR channel, replicated to 3, as real NIR has R = G = B (the paper's
+    /// generators output 3 free channels).
+    pub grey_nir: bool,
 }
 
 impl Default for ModelConfig {
@@ -84,6 +111,7 @@ impl Default for ModelConfig {
             cyclegan_res_blocks: 9,
             eta: 0.008,
             smn_input: SmnInput::Concat,
+            grey_nir: false,
         }
     }
 }
@@ -109,6 +137,12 @@ pub struct LossConfig {
     pub supervision: Supervision,
     /// History pool of fakes for the discriminators.
     pub pool_size: usize,
+    /// Iterations after the warm-up over which the auxiliary weight rises linearly from 0 to alpha_aux
+    /// (0: the full weight from the first full iteration, as the paper).
+    pub aux_ramp: u64,
+    /// The SMN's appearance term at full resolution (every scale's disparity upsampled before warping,
+    /// monodepth2) instead of at each scale (monodepth, the paper's reference).
+    pub full_res: bool,
 }
 
 impl Default for LossConfig {
@@ -128,6 +162,8 @@ impl Default for LossConfig {
             aux: true,
             supervision: Supervision::Nir,
             pool_size: 50,
+            aux_ramp: 0,
+            full_res: false,
         }
     }
 }
@@ -137,6 +173,8 @@ impl Default for LossConfig {
 pub struct TrainConfig {
     pub batch: usize,
     pub lr: f64,
+    /// The SMN's learning rate where it differs from `lr` (0: `lr`, as the paper).
+    pub smn_lr: f64,
     pub gan_beta1: f64,
     pub gan_beta2: f64,
     pub smn_beta1: f64,
@@ -156,6 +194,8 @@ pub struct TrainConfig {
     pub sample_every: u64,
     pub checkpoint_every: u64,
     pub keep_checkpoints: usize,
+    /// Validate every this many iterations (and at the end) when `data.val` is set; 0: at the end only.
+    pub val_every: u64,
 }
 
 impl Default for TrainConfig {
@@ -163,6 +203,7 @@ impl Default for TrainConfig {
         Self {
             batch: 16,
             lr: 2e-4,
+            smn_lr: 0.0,
             gan_beta1: 0.5,
             gan_beta2: 0.999,
             smn_beta1: 0.9,
@@ -177,6 +218,7 @@ impl Default for TrainConfig {
             sample_every: 500,
             checkpoint_every: 1000,
             keep_checkpoints: 3,
+            val_every: 0,
         }
     }
 }
@@ -203,6 +245,20 @@ pub struct DataConfig {
     /// Procedural data: number of scenes and their seed.
     pub procedural_count: usize,
     pub procedural_seed: u64,
+    /// Procedural data: the right view's spectrum (`vis` gives the same-spectrum control).
+    pub procedural_right: Spectrum,
+    /// Validation pairs with ground truth, evaluated during training with `eval`'s code.
+    pub val: ValFormat,
+    /// Root (folder, list file or PittsStereo tree) of the validation pairs.
+    pub val_root: String,
+    /// Procedural validation: scene count and seed.
+    pub val_count: usize,
+    pub val_seed: u64,
+    /// Pixel-aligned RGB/NIR pairs (`<key>_rgb.*`, `<key>_nir.*`) that score the translator during
+    /// validation (L1 and SSIM of fake NIR against real NIR); empty: none.
+    pub translation_root: String,
+    /// At most this many of those pairs are scored.
+    pub translation_count: usize,
 }
 
 impl Default for DataConfig {
@@ -220,6 +276,13 @@ impl Default for DataConfig {
             skip_bad: false,
             procedural_count: 256,
             procedural_seed: 1,
+            procedural_right: Spectrum::Nir,
+            val: ValFormat::None,
+            val_root: String::new(),
+            val_count: 50,
+            val_seed: 1000,
+            translation_root: String::new(),
+            translation_count: 16,
         }
     }
 }
@@ -276,6 +339,9 @@ impl Config {
         if self.train.lr.is_nan() || self.train.lr <= 0.0 {
             bail!("config: train.lr = {}: must be positive", self.train.lr);
         }
+        if self.train.smn_lr.is_nan() || self.train.smn_lr < 0.0 {
+            bail!("config: train.smn_lr = {}: must be 0 (use train.lr) or positive", self.train.smn_lr);
+        }
         if !(0.0..=1.0).contains(&self.train.flip_prob) {
             bail!("config: train.flip_prob = {}: must be in [0, 1]", self.train.flip_prob);
         }
@@ -314,6 +380,14 @@ impl Config {
         }
         if self.data.format != DataFormat::Procedural && self.data.root.is_empty() {
             bail!("config: data.root must be set for data.format = {:?}", self.data.format);
+        }
+        if matches!(self.data.val, ValFormat::Folder | ValFormat::List | ValFormat::Pittsstereo)
+            && self.data.val_root.is_empty()
+        {
+            bail!("config: data.val_root must be set for data.val = {:?}", self.data.val);
+        }
+        if self.data.val == ValFormat::Procedural && self.data.val_count == 0 {
+            bail!("config: data.val_count must be at least 1 for procedural validation");
         }
         if self.data.workers == 0 || self.data.prefetch == 0 {
             bail!("config: data.workers and data.prefetch must be at least 1");

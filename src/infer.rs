@@ -8,7 +8,6 @@ use crate::config::Config;
 use crate::data::RawPair;
 use crate::io::{Image, Pfm};
 use crate::models::Networks;
-use crate::train::predict;
 use anyhow::{bail, Result};
 use std::path::{Path, PathBuf};
 use tch::Device;
@@ -37,30 +36,49 @@ impl Model {
 
     /// Left disparity in pixels of the input image, at the input's size.
     pub fn disparity(&self, left: &Image, right: &Image) -> Result<Pfm> {
-        if (left.w, left.h) != (right.w, right.h) {
-            bail!("left is {}x{} but right is {}x{}", left.w, left.h, right.w, right.h);
-        }
-        for (name, img) in [("left", left), ("right", right)] {
-            if img.c != 1 && img.c != 3 {
-                bail!("{name} image has {} channels (expected 1 or 3)", img.c);
-            }
-        }
-        let (w, h) = self.run_size();
-        let t = |img: &Image| img.to_rgb().resize(w, h).to_tensor().to_device(self.device) * 2.0 - 1.0;
-        let (a, b) = (t(left), t(right));
-        let disp = predict(&self.nets, &self.cfg, &a, &b);
-        // The SMN predicts a fraction of the width of the tensors it was trained on (the crop, if any).
-        let train_w = self.cfg.input_size().0 as f64;
-        let px = tch::no_grad(|| {
-            disp.left(0).upsample_bilinear2d([left.h as i64, left.w as i64], false, None, None)
-                * (train_w * left.w as f64 / w as f64)
-        });
-        let img = Image::from_tensor(&px.squeeze_dim(0))?;
-        Ok(Pfm::grey(left.w, left.h, img.data))
+        disparity(&self.nets, &self.cfg, self.device, left, right)
     }
 
     pub fn disparity_pair(&self, p: &RawPair) -> Result<Pfm> {
         self.disparity(&p.left, &p.right)
             .map_err(|e| e.context(format!("pair {} / {}", p.left_path.display(), p.right_path.display())))
     }
+}
+
+/// Left disparity of a pair in pixels of the input image, at the input's size, from networks `nets`
+/// trained under `cfg` (the model of a checkpoint, or the trainer's during validation).
+pub fn disparity(nets: &Networks, cfg: &Config, device: Device, left: &Image, right: &Image) -> Result<Pfm> {
+    if (left.w, left.h) != (right.w, right.h) {
+        bail!("left is {}x{} but right is {}x{}", left.w, left.h, right.w, right.h);
+    }
+    for (name, img) in [("left", left), ("right", right)] {
+        if img.c != 1 && img.c != 3 {
+            bail!("{name} image has {} channels (expected 1 or 3)", img.c);
+        }
+    }
+    let (w, h) = (cfg.data.width as usize, cfg.data.height as usize);
+    let t = |img: &Image| img.to_rgb().resize(w, h).to_tensor().to_device(device) * 2.0 - 1.0;
+    let (a, b) = (t(left), t(right));
+    let disp = nets.predict(cfg.model.smn_input, &a, &b);
+    // The SMN predicts a fraction of the width of the tensors it was trained on (the crop, if any).
+    let train_w = cfg.input_size().0 as f64;
+    let px = tch::no_grad(|| {
+        disp.left(0).upsample_bilinear2d([left.h as i64, left.w as i64], false, None, None)
+            * (train_w * left.w as f64 / w as f64)
+    });
+    let img = Image::from_tensor(&px.squeeze_dim(0))?;
+    Ok(Pfm::grey(left.w, left.h, img.data))
+}
+
+/// The fake NIR G_B(F(I)) of a VIS image, at the image's size, in [0, 1] (one channel), run at the
+/// networks' input size: what the translation score compares against the real NIR.
+pub fn fake_nir(nets: &Networks, cfg: &Config, device: Device, vis: &Image) -> Result<Option<Image>> {
+    let Some(stn) = nets.stn.as_ref() else {
+        return Ok(None);
+    };
+    let (w, h) = (cfg.data.width as usize, cfg.data.height as usize);
+    let a = vis.to_rgb().resize(w, h).to_tensor().to_device(device) * 2.0 - 1.0;
+    let fb = tch::no_grad(|| ((stn.to_b(&a) + 1.0) * 0.5).mean_dim(1, false, tch::Kind::Float));
+    let img = Image::from_tensor(&fb)?;
+    Ok(Some(img.resize(vis.w, vis.h)))
 }

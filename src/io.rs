@@ -51,56 +51,35 @@ impl Image {
         out
     }
 
-    /// Bilinear resize (align-corners = false, as image libraries do), each channel alike.
+    /// Resize, each channel alike and each axis on its own: where an axis shrinks, every output pixel
+    /// is the exact area average of its footprint in the source (fractional edge pixels weighted by their
+    /// overlap, as PIL's BOX filter and OpenCV's INTER_AREA), so no texture aliases and no source column
+    /// is dropped; where an axis grows, bilinear (half-pixel centres, as image libraries do). Pixel
+    /// centres map as x_src = (x + 0.5) * src_w / w - 0.5 in both cases, so the geometry (and thus a
+    /// disparity in pixels times the width ratio) is preserved to the right edge.
     pub fn resize(&self, w: usize, h: usize) -> Image {
         if w == self.w && h == self.h {
             return self.clone();
         }
-        let mut out = Image::new(self.c, h, w);
-        let sx = self.w as f32 / w as f32;
-        let sy = self.h as f32 / h as f32;
-        // Box-average first when shrinking a lot, so that texture does not alias.
-        let src = if sx >= 2.0 || sy >= 2.0 {
-            self.box_shrink(sx.floor().max(1.0) as usize, sy.floor().max(1.0) as usize)
-        } else {
-            self.clone()
-        };
-        let sx = src.w as f32 / w as f32;
-        let sy = src.h as f32 / h as f32;
-        for y in 0..h {
-            let fy = ((y as f32 + 0.5) * sy - 0.5).clamp(0.0, (src.h - 1) as f32);
-            let y0 = fy.floor() as usize;
-            let y1 = (y0 + 1).min(src.h - 1);
-            let ty = fy - y0 as f32;
-            for x in 0..w {
-                let fx = ((x as f32 + 0.5) * sx - 0.5).clamp(0.0, (src.w - 1) as f32);
-                let x0 = fx.floor() as usize;
-                let x1 = (x0 + 1).min(src.w - 1);
-                let tx = fx - x0 as f32;
-                for c in 0..src.c {
-                    let a = src.at(c, y0, x0) * (1.0 - tx) + src.at(c, y0, x1) * tx;
-                    let b = src.at(c, y1, x0) * (1.0 - tx) + src.at(c, y1, x1) * tx;
-                    out.set(c, y, x, a * (1.0 - ty) + b * ty);
+        let wx = resample_weights(self.w, w);
+        let wy = resample_weights(self.h, h);
+        // Rows first (along x), then columns (along y).
+        let mut tmp = Image::new(self.c, self.h, w);
+        for c in 0..self.c {
+            for y in 0..self.h {
+                let row = &self.data[(c * self.h + y) * self.w..(c * self.h + y + 1) * self.w];
+                for (x, taps) in wx.iter().enumerate() {
+                    let v: f32 = taps.iter().map(|&(j, k)| row[j] * k).sum();
+                    tmp.set(c, y, x, v);
                 }
             }
         }
-        out
-    }
-
-    fn box_shrink(&self, fx: usize, fy: usize) -> Image {
-        let (w, h) = (self.w / fx, self.h / fy);
         let mut out = Image::new(self.c, h, w);
-        let norm = 1.0 / (fx * fy) as f32;
         for c in 0..self.c {
-            for y in 0..h {
+            for (y, taps) in wy.iter().enumerate() {
                 for x in 0..w {
-                    let mut s = 0.0;
-                    for dy in 0..fy {
-                        for dx in 0..fx {
-                            s += self.at(c, y * fy + dy, x * fx + dx);
-                        }
-                    }
-                    out.set(c, y, x, s * norm);
+                    let v: f32 = taps.iter().map(|&(j, k)| tmp.at(c, j, x) * k).sum();
+                    out.set(c, y, x, v);
                 }
             }
         }
@@ -136,6 +115,39 @@ impl Image {
         let data = Vec::<f32>::try_from(t.view([-1]))?;
         Ok(Image { c: s[0] as usize, h: s[1] as usize, w: s[2] as usize, data })
     }
+}
+
+/// The taps (source index, weight) of each of `n_out` output samples resampled from `n_in`: the area
+/// footprint [i s, (i + 1) s) with s = n_in / n_out when shrinking, bilinear when growing. Weights sum to 1.
+pub fn resample_weights(n_in: usize, n_out: usize) -> Vec<Vec<(usize, f32)>> {
+    let s = n_in as f64 / n_out as f64;
+    (0..n_out)
+        .map(|i| {
+            if s > 1.0 {
+                let (lo, hi) = (i as f64 * s, ((i + 1) as f64 * s).min(n_in as f64));
+                let mut taps = vec![];
+                let mut j = lo.floor() as usize;
+                while (j as f64) < hi && j < n_in {
+                    let overlap = (hi.min(j as f64 + 1.0) - lo.max(j as f64)).max(0.0);
+                    if overlap > 0.0 {
+                        taps.push((j, (overlap / (hi - lo)) as f32));
+                    }
+                    j += 1;
+                }
+                taps
+            } else {
+                let f = ((i as f64 + 0.5) * s - 0.5).clamp(0.0, (n_in - 1) as f64);
+                let j0 = f.floor() as usize;
+                let j1 = (j0 + 1).min(n_in - 1);
+                let t = (f - j0 as f64) as f32;
+                if j1 == j0 || t == 0.0 {
+                    vec![(j0, 1.0)]
+                } else {
+                    vec![(j0, 1.0 - t), (j1, t)]
+                }
+            }
+        })
+        .collect()
 }
 
 /// Reads an image as planar f32 in [0, 1]: 1 channel for grey sources, 3 for colour (alpha dropped).

@@ -27,4 +27,5 @@ pub mod run;
 pub mod simulate;
 pub mod summary;
 pub mod train;
+pub mod validate;
 pub mod warp;

@@ -82,6 +82,9 @@ pub struct SmnWeights {
     pub ssim_alpha: f64,
     pub window: i64,
     pub scales: usize,
+    /// Appearance at full resolution: every scale's disparity upsampled to the supervision images'
+    /// size before warping (monodepth2), instead of the images downsampled to each scale (monodepth).
+    pub full_res: bool,
 }
 
 /// The SMN loss and its three terms (each summed over left, right and scales, before weighting).
@@ -105,11 +108,19 @@ pub fn smn_loss(disp: &Disparities, sup_l: &Tensor, sup_r: &Tensor, wt: &SmnWeig
         let (h, w) = (d_l.size()[2], d_l.size()[3]);
         let img_l = sup_l.adaptive_avg_pool2d([h, w]);
         let img_r = sup_r.adaptive_avg_pool2d([h, w]);
-        let (rec_l, mask_l) = rebuild_left(&img_r, &(&d_l * w as f64));
-        let (rec_r, mask_r) = rebuild_right(&img_l, &(&d_r * w as f64));
+        let (ap_l, ap_r, ap_dl, ap_dr) = if wt.full_res {
+            let (fh, fw) = (sup_l.size()[2], sup_l.size()[3]);
+            let up = |d: &Tensor| d.upsample_bilinear2d([fh, fw], false, None, None);
+            (sup_l.shallow_clone(), sup_r.shallow_clone(), up(&d_l), up(&d_r))
+        } else {
+            (img_l.shallow_clone(), img_r.shallow_clone(), d_l.shallow_clone(), d_r.shallow_clone())
+        };
+        let aw = ap_l.size()[3] as f64;
+        let (rec_l, mask_l) = rebuild_left(&ap_r, &(&ap_dl * aw));
+        let (rec_r, mask_r) = rebuild_right(&ap_l, &(&ap_dr * aw));
         ap = ap
-            + appearance(&img_l, &rec_l, &mask_l, wt.ssim_alpha, wt.window)
-            + appearance(&img_r, &rec_r, &mask_r, wt.ssim_alpha, wt.window);
+            + appearance(&ap_l, &rec_l, &mask_l, wt.ssim_alpha, wt.window)
+            + appearance(&ap_r, &rec_r, &mask_r, wt.ssim_alpha, wt.window);
         let scale_div = 2f64.powi(s as i32);
         ds = ds + (smoothness(&d_l, &img_l) + smoothness(&d_r, &img_r)) / scale_div;
         let (lr_l, lr_r) = lr_consistency(&d_l, &d_r);

@@ -4,7 +4,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
-use xstereo::config::{Config, DataFormat};
+use xstereo::config::{Config, DataFormat, Spectrum};
 use xstereo::{ablate, bench, data, device, draw, eval, infer, io, run, simulate, summary};
 
 #[derive(Parser)]
@@ -79,6 +79,10 @@ enum Cmd {
         /// Stop after this many iterations in this process (resume later).
         #[arg(long)]
         max_steps: Option<u64>,
+        /// Start from the weights of this checkpoint (or run folder), with fresh optimisers and schedule:
+        /// fine-tune a trained model on a new rig's unlabeled pairs.
+        #[arg(long)]
+        init: Option<PathBuf>,
     },
     /// Disparity of VIS/NIR pairs from a trained checkpoint, written as PFM (and PNG).
     Infer {
@@ -194,9 +198,20 @@ enum SimCmd {
         size: String,
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// The right view's spectrum: nir (cross-spectral) or vis (the same-spectrum control).
+        #[arg(long, default_value = "nir", value_parser = parse_spectrum)]
+        right: Spectrum,
         #[arg(long)]
         out: PathBuf,
     },
+}
+
+fn parse_spectrum(s: &str) -> Result<Spectrum> {
+    Ok(match s {
+        "nir" => Spectrum::Nir,
+        "vis" => Spectrum::Vis,
+        _ => bail!("spectrum {s:?}: expected nir or vis"),
+    })
 }
 
 fn parse_size(s: &str) -> Result<(usize, usize)> {
@@ -287,7 +302,7 @@ fn run_cli(cli: Cli) -> Result<()> {
     let threads = device::set_threads(g.threads);
     let dev = || device::parse_device(&g.device);
     match cli.cmd {
-        Cmd::Train { cfg, data, format, out, resume, overwrite, skip_bad, quiet, max_steps } => {
+        Cmd::Train { cfg, data, format, out, resume, overwrite, skip_bad, quiet, max_steps, init } => {
             let mut extra = vec![];
             if let Some(d) = &data {
                 extra.push(format!("data.root={:?}", d.display().to_string()));
@@ -344,6 +359,7 @@ fn run_cli(cli: Cli) -> Result<()> {
                 seed: g.seed,
                 quiet,
                 max_steps,
+                init,
             })?;
             println!("{}", ckpt.display());
         }
@@ -440,10 +456,10 @@ fn run_cli(cli: Cli) -> Result<()> {
                 let n = simulate::render(&input, &out, &m, |name| tracing::info!("rendered {name}"))?;
                 println!("{n} scenes rendered into {}", out.display());
             }
-            SimCmd::Procedural { count, size, seed, out } => {
+            SimCmd::Procedural { count, size, seed, right, out } => {
                 let (w, h) = parse_size(&size)?;
                 let b = bar(count as u64);
-                simulate::procedural(count, w, h, seed, &out, |_| b.inc(1))?;
+                simulate::procedural(count, w, h, seed, right, &out, |_| b.inc(1))?;
                 b.finish();
                 println!("{count} procedural scenes ({w}x{h}, seed {seed}) written to {}", out.display());
             }

@@ -9,6 +9,7 @@ use crate::data::{self, loader::Loader, Prepare};
 use crate::draw;
 use crate::io::Image;
 use crate::train::{budget, finest_pixels, to_unit, Trainer};
+use crate::validate::Validator;
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::Write;
@@ -47,9 +48,16 @@ pub struct TrainOptions {
     pub quiet: bool,
     /// Stop after this many iterations in this process (the budget stays the config's).
     pub max_steps: Option<u64>,
+    /// Start from the weights of this checkpoint (or run folder's newest), with fresh optimisers,
+    /// pools and schedule: fine-tuning, as monodepth2's `--load_weights_folder`.
+    pub init: Option<PathBuf>,
 }
 
 pub const METRICS_FILE: &str = "metrics.jsonl";
+/// The checkpoint with the best validation score so far (a copy of that step's checkpoint).
+pub const BEST_DIR: &str = "best";
+/// Beside the best checkpoint's files: its step and validation values.
+pub const BEST_FILE: &str = "val.json";
 
 /// Trains; returns the folder of the last checkpoint written.
 pub fn train(opts: TrainOptions) -> Result<PathBuf> {
@@ -76,6 +84,7 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
         }
         if opts.overwrite && run.exists() {
             let _ = std::fs::remove_dir_all(run.join("checkpoints"));
+            let _ = std::fs::remove_dir_all(run.join(BEST_DIR));
             let _ = std::fs::remove_file(run.join(METRICS_FILE));
             let _ = std::fs::remove_dir_all(run.join("samples"));
         }
@@ -86,13 +95,20 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
         .with_context(|| format!("cannot write {}", run.join("config.toml").display()))?;
 
     let src = data::open_source(&cfg)?;
+    let validator = Validator::open(&cfg)?;
     let mut trainer = Trainer::new(&cfg, opts.device, seed);
     let mut last_ckpt = None;
     if let Some(p) = &resume_from {
         let st = trainer.restore(p)?;
         tracing::info!("resumed {} at step {} (epoch {})", p.display(), st.step, st.epoch);
         last_ckpt = Some(p.clone());
+    } else if let Some(init) = &opts.init {
+        let ckpt = checkpoint::resolve(init)?;
+        checkpoint::load_networks(&trainer.nets, &ckpt)
+            .with_context(|| format!("--init {}: its networks do not fit this config", ckpt.display()))?;
+        tracing::info!("initialised the networks from {} (fresh optimisers and schedule)", ckpt.display());
     }
+    let mut best = read_best(run);
     let (total, warmup) = budget(&cfg, src.len());
     let per_epoch = data::loader::batches_per_epoch(src.len(), cfg.train.batch);
     if trainer.step >= total {
@@ -127,6 +143,17 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
         .append(true)
         .open(run.join(METRICS_FILE))
         .with_context(|| format!("cannot open {}", run.join(METRICS_FILE).display()))?;
+    if let (Some(v), true) = (&validator, trainer.step == 0) {
+        let mut rec = serde_json::Map::new();
+        rec.insert("step".into(), 0.into());
+        rec.insert("kind".into(), "reference".into());
+        for (k, x) in &v.references {
+            rec.insert(k.clone(), serde_json::json!(x));
+        }
+        writeln!(metrics, "{}", serde_json::Value::Object(rec))?;
+        tracing::info!("validation references: {}", short_values(&v.references));
+    }
+    let mut val_msg = String::new();
     let bar = if opts.quiet { ProgressBar::hidden() } else { ProgressBar::new(total) };
     bar.set_style(
         ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {per_sec} ETA {eta} {msg}")
@@ -163,7 +190,7 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
             .filter(|(k, _)| ["d", "g", "smn", "aux"].contains(k))
             .map(|(k, v)| format!("{k} {v:.3}"))
             .collect();
-        bar.set_message(format!("{}{}", if warm { "warm-up " } else { "" }, msg.join(" ")));
+        bar.set_message(format!("{}{}{val_msg}", if warm { "warm-up " } else { "" }, msg.join(" ")));
         if done.is_multiple_of(cfg.train.log_every) || done == total {
             let secs = window_t.elapsed().as_secs_f64() / window_n.max(1) as f64;
             let wait = (loader.waited - window_wait).as_secs_f64() / window_n.max(1) as f64;
@@ -175,6 +202,7 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
                 rec.insert((*k).into(), serde_json::json!(v));
             }
             rec.insert("lr".into(), cfg.train.lr.into());
+            rec.insert("smn_lr".into(), trainer.opt_s.lr.into());
             rec.insert("sec_per_step".into(), serde_json::json!(secs));
             rec.insert("data_wait_s".into(), serde_json::json!(wait));
             rec.insert("steps_s".into(), serde_json::json!(rep.step_s));
@@ -189,8 +217,36 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
             sample_grid(&trainer, &a, &b).and_then(|c| c.save(&path)).context("writing sample grid")?;
         }
         let stopping = stop.load(Ordering::SeqCst);
+        let mut saved = false;
         if done.is_multiple_of(cfg.train.checkpoint_every) || done == total || stopping {
             last_ckpt = Some(trainer.save(run, done / per_epoch)?);
+            saved = true;
+        }
+        let val_due = (cfg.train.val_every > 0 && done.is_multiple_of(cfg.train.val_every)) || done == total;
+        if let (Some(v), true) = (&validator, val_due) {
+            let values = v.run(&trainer.nets, &cfg, opts.device).context("validation")?;
+            let mut rec = serde_json::Map::new();
+            rec.insert("step".into(), done.into());
+            rec.insert("kind".into(), "val".into());
+            for (k, x) in &values {
+                rec.insert(k.clone(), serde_json::json!(x));
+            }
+            writeln!(metrics, "{}", serde_json::Value::Object(rec))?;
+            metrics.flush()?;
+            val_msg = format!(" | val {}", short_values(&values));
+            bar.set_message(format!("{}{val_msg}", msg.join(" ")));
+            if !opts.quiet {
+                bar.println(format!("step {done}: {}", short_values(&values)));
+            }
+            if let Some(score) = Validator::score(&values) {
+                if !warm && best.is_none_or(|b| score < b) {
+                    if !saved {
+                        last_ckpt = Some(trainer.save(run, done / per_epoch)?);
+                    }
+                    save_best(run, last_ckpt.as_ref().unwrap(), done, &values)?;
+                    best = Some(score);
+                }
+            }
         }
         if stopping {
             bar.abandon_with_message("interrupted");
@@ -214,6 +270,51 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
     Ok(ckpt)
 }
 
+/// The headline values for the progress line and the log.
+fn short_values(values: &[(String, f64)]) -> String {
+    let keys = ["val_epe", "val_bad3", "val_mean_rmse", "trans_proc_l1", "trans_real_l1", "const_oracle_epe"];
+    values
+        .iter()
+        .filter(|(k, _)| keys.contains(&k.as_str()))
+        .map(|(k, v)| format!("{} {v:.3}", k.trim_start_matches("val_")))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+/// The best validation score recorded in the run folder, if any.
+fn read_best(run: &Path) -> Option<f64> {
+    let text = std::fs::read_to_string(run.join(BEST_DIR).join(BEST_FILE)).ok()?;
+    serde_json::from_str::<serde_json::Value>(&text).ok()?["score"].as_f64()
+}
+
+/// Copies checkpoint `ckpt` to `<run>/best` (written beside it under a temporary name, then renamed
+/// into place, so a cut-off copy never replaces the previous best) with its validation values.
+fn save_best(run: &Path, ckpt: &Path, step: u64, values: &[(String, f64)]) -> Result<()> {
+    let tmp = run.join(format!(".tmp-best-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp)?;
+    for e in std::fs::read_dir(ckpt)? {
+        let e = e?;
+        std::fs::copy(e.path(), tmp.join(e.file_name()))
+            .with_context(|| format!("copying {} to the best checkpoint", e.path().display()))?;
+    }
+    let mut rec = serde_json::Map::new();
+    rec.insert("step".into(), step.into());
+    rec.insert("score".into(), serde_json::json!(Validator::score(values)));
+    for (k, x) in values {
+        rec.insert(k.clone(), serde_json::json!(x));
+    }
+    std::fs::write(tmp.join(BEST_FILE), serde_json::to_string_pretty(&serde_json::Value::Object(rec))?)?;
+    let dst = run.join(BEST_DIR);
+    let old = run.join(format!(".old-best-{}", std::process::id()));
+    if dst.exists() {
+        std::fs::rename(&dst, &old)?;
+    }
+    std::fs::rename(&tmp, &dst).with_context(|| format!("cannot move the best checkpoint into {}", dst.display()))?;
+    let _ = std::fs::remove_dir_all(&old);
+    Ok(())
+}
+
 /// Up to 4 rows of: left VIS, fake NIR, right NIR, fake VIS, left disparity (colour, shared range).
 pub fn sample_grid(trainer: &Trainer, a: &Tensor, b: &Tensor) -> Result<draw::Canvas> {
     let n = a.size()[0].min(4);
@@ -232,7 +333,11 @@ pub fn sample_grid(trainer: &Trainer, a: &Tensor, b: &Tensor) -> Result<draw::Ca
     let mut rows = vec![];
     for i in 0..n {
         let img = |t: &Tensor| Image::from_tensor(&to_unit(&t.get(i)));
-        let grey = |w: usize, h: usize| Image::new(3, h, w);
+        let grey = |w: usize, h: usize| {
+            let mut g = Image::new(3, h, w);
+            g.data.fill(0.5);
+            g
+        };
         let mut row = vec![img(&a)?];
         row.push(match &fake_b {
             Some(t) => img(t)?,
@@ -261,10 +366,15 @@ pub fn plot_metrics(run: &Path) -> Result<PathBuf> {
         let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
             continue;
         };
+        if v["kind"] == "reference" {
+            continue;
+        }
         let step = v["step"].as_f64().unwrap_or(0.0);
         if let Some(obj) = v.as_object() {
             for (k, val) in obj {
-                if ["step", "epoch", "phase", "lr", "steps_s", "data_wait_s", "sec_per_step"].contains(&k.as_str()) {
+                if ["step", "epoch", "phase", "kind", "lr", "smn_lr", "steps_s", "data_wait_s", "sec_per_step"]
+                    .contains(&k.as_str())
+                {
                     continue;
                 }
                 if let Some(x) = val.as_f64() {

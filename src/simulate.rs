@@ -2,6 +2,7 @@
 //! `render` replaces the right view of any RGB stereo set with its NIR rendering under the cubic
 //! RGB->NIR model (geometry and ground truth untouched); `procedural` writes procedural scenes.
 
+use crate::config::Spectrum;
 use crate::data::folder::FolderSource;
 use crate::data::nir::NirModel;
 use crate::data::{procedural, PairSource};
@@ -38,17 +39,18 @@ pub fn render(input: &Path, out: &Path, model: &NirModel, mut progress: impl FnM
     Ok(src.len())
 }
 
-/// Writes `count` procedural scenes of `w` x `h` from `seed` into `out/<name>/`.
+/// Writes `count` procedural scenes of `w` x `h` from `seed` into `out/<name>/`, the right view in `right`.
 pub fn procedural(
     count: usize,
     w: usize,
     h: usize,
     seed: u64,
+    right: Spectrum,
     out: &Path,
     mut progress: impl FnMut(&str),
 ) -> Result<()> {
     for i in 0..count {
-        let p = procedural::scene(seed, i as u64, w, h);
+        let p = procedural::scene_with(seed, i as u64, w, h, right);
         let dir = out.join(&p.name);
         write_png(&dir.join("left.png"), &p.left)?;
         write_png(&dir.join("right.png"), &p.right)?;
@@ -57,7 +59,7 @@ pub fn procedural(
             "source": "xstereo simulate procedural",
             "seed": seed, "index": i, "width": w, "height": h,
             "ground_truth": "dense, exact (left view, pixels, d = x_left - x_right)",
-            "left": "VIS", "right": "NIR (1 channel)",
+            "left": "VIS", "right": match right { Spectrum::Nir => "NIR (1 channel)", Spectrum::Vis => "VIS (same-spectrum control)" },
         });
         std::fs::write(dir.join("meta.json"), serde_json::to_string_pretty(&meta)?)?;
         progress(&p.name);

@@ -114,7 +114,8 @@ impl Trainer {
         let opt_d = has_stn.then(|| Adam::new("d", &nets.disc_vs, t.lr, gan, t.adam_eps));
         let opt_g = has_stn.then(|| Adam::new("g", &nets.stn_vs, t.lr, gan, t.adam_eps));
         let opt_aux = (has_stn && cfg.loss.aux).then(|| Adam::new("aux", &nets.stn_vs, t.lr, gan, t.adam_eps));
-        let opt_s = Adam::new("s", &nets.smn_vs, t.lr, (t.smn_beta1, t.smn_beta2), t.adam_eps);
+        let smn_lr = if t.smn_lr > 0.0 { t.smn_lr } else { t.lr };
+        let opt_s = Adam::new("s", &nets.smn_vs, smn_lr, (t.smn_beta1, t.smn_beta2), t.adam_eps);
         Trainer {
             cfg: cfg.clone(),
             device,
@@ -141,6 +142,7 @@ impl Trainer {
             ssim_alpha: l.ssim_alpha,
             window: l.ssim_window,
             scales: l.scales,
+            full_res: l.full_res,
         }
     }
 
@@ -311,7 +313,7 @@ impl Trainer {
         let (h, w) = (a.size()[2], a.size()[3]);
         let px = |d: Tensor| d.detach().upsample_bilinear2d([h, w], false, None, None) * w as f64;
         let (d_l, d_r) = (px(smn.disp.left(0)), px(smn.disp.right(0)));
-        let alpha = self.cfg.loss.alpha_aux;
+        let alpha = self.cfg.loss.alpha_aux * aux_ramp(self.opt_s.t, self.cfg.loss.aux_ramp);
         let opt = self.opt_aux.as_mut().unwrap();
         let loss = losses::aux_loss(fb, b, fa, a, &d_l, &d_r, alpha);
         let v = descend(opt, &loss, "aux", self.step)?;
@@ -398,16 +400,17 @@ impl Trainer {
 
 /// The SMN's disparities for left VIS `a` and right NIR `b` ([N,3,H,W] in [-1, 1]), without gradients.
 pub fn predict(nets: &Networks, cfg: &Config, a: &Tensor, b: &Tensor) -> Disparities {
-    tch::no_grad(|| {
-        let x = match (cfg.model.smn_input, nets.stn.as_ref()) {
-            (SmnInput::Concat, Some(stn)) => {
-                let (fake_nir_l, fake_vis_r) = stn.translate_both(a, b);
-                DispNet::prepare_input(&Tensor::cat(&[a, &fake_nir_l], 1), &Tensor::cat(&[&fake_vis_r, b], 1))
-            }
-            _ => DispNet::prepare_input(a, b),
-        };
-        nets.smn.forward(&x)
-    })
+    nets.predict(cfg.model.smn_input, a, b)
+}
+
+/// The factor on alpha_aux after `full` full iterations (SMN steps, this one included): rising
+/// linearly to 1 over `ramp` of them (`loss.aux_ramp`; 0: 1 from the start, as the paper).
+pub fn aux_ramp(full: u64, ramp: u64) -> f64 {
+    if ramp == 0 {
+        1.0
+    } else {
+        (full as f64 / ramp as f64).min(1.0)
+    }
 }
 
 /// Iterations in all and in warm-up, for a dataset of `len` pairs (config `train`).

@@ -76,6 +76,7 @@ fn n_steps_equal_half_plus_resume_plus_half() {
         seed: 7,
         quiet: true,
         max_steps: max,
+        init: None,
     };
     let half = xstereo::run::train(opts(false, Some(3))).unwrap();
     assert!(half.ends_with("step-00000003"), "{}", half.display());
@@ -107,4 +108,38 @@ fn n_steps_equal_half_plus_resume_plus_half() {
     let metrics = std::fs::read_to_string(two.join("metrics.jsonl")).unwrap();
     assert_eq!(metrics.lines().count(), 6, "one line per logged step across both processes");
     assert!(metrics.lines().last().unwrap().contains("\"aux\""));
+}
+
+#[test]
+fn the_translator_learns_a_fake_nir_closer_to_the_true_nir_than_grey() {
+    let _g = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    // Procedural scenes know the NIR rendering of the left view exactly; the translation score compares
+    // G_B(F(left VIS)) with it. Steps 1-2 only (warm-up), tiny widths, 64x64.
+    let cfg = tiny_with(&["data.val=\"procedural\"", "data.val_count=4", "data.val_seed=55", "model.stn_width=0.125"]);
+    let v = xstereo::validate::Validator::open(&cfg).unwrap().unwrap();
+    let grey = v.references.iter().find(|r| r.0 == "trans_proc_l1_grey").unwrap().1;
+    let score = |t: &Trainer| {
+        let vals = v.run(&t.nets, &cfg, Device::Cpu).unwrap();
+        vals.iter().find(|r| r.0 == "trans_proc_l1").unwrap().1
+    };
+    let src = xstereo::data::procedural::ProceduralSource::new(16, 8, 64, 64);
+    let mut t = Trainer::new(&cfg, Device::Cpu, 3);
+    let before = score(&t);
+    let mut rng = xstereo::rng::Rng::derive(1, &[2]);
+    let prep = xstereo::data::Prepare::from_config(&cfg);
+    for i in 0..40 {
+        let (mut ls, mut rs) = (vec![], vec![]);
+        for k in 0..2 {
+            use xstereo::data::PairSource;
+            let p = src.load((i * 2 + k) % 16).unwrap();
+            let (l, r) = prep.apply(&p, &mut rng);
+            ls.push(l.to_tensor() * 2.0 - 1.0);
+            rs.push(r.to_tensor() * 2.0 - 1.0);
+        }
+        t.train_step(&Tensor::cat(&ls, 0), &Tensor::cat(&rs, 0), true).unwrap();
+    }
+    let after = score(&t);
+    eprintln!("fake NIR L1 to the true NIR: untrained {before:.3}, after 40 GAN steps {after:.3}, grey {grey:.3}");
+    assert!(after < before, "the GAN steps did not bring the fake NIR closer ({before:.3} -> {after:.3})");
+    assert!(after < grey, "the fake NIR ({after:.3}) is not closer to the true NIR than grey ({grey:.3})");
 }

@@ -144,6 +144,7 @@ fn a_cut_off_checkpoint_write_does_not_replace_the_previous_one() {
         seed: 7,
         quiet: true,
         max_steps: None,
+        init: None,
     })
     .unwrap();
     assert!(end.ends_with("step-00000005"));

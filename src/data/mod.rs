@@ -103,12 +103,15 @@ impl Prepare {
 pub fn open_source(cfg: &Config) -> Result<Arc<dyn PairSource>> {
     let d = &cfg.data;
     let src: Arc<dyn PairSource> = match d.format {
-        DataFormat::Procedural => Arc::new(procedural::ProceduralSource::new(
-            d.procedural_count,
-            d.procedural_seed,
-            d.width as usize,
-            d.height as usize,
-        )),
+        DataFormat::Procedural => Arc::new(
+            procedural::ProceduralSource::new(
+                d.procedural_count,
+                d.procedural_seed,
+                d.width as usize,
+                d.height as usize,
+            )
+            .with_right(d.procedural_right),
+        ),
         DataFormat::Folder => Arc::new(folder::FolderSource::open(std::path::Path::new(&d.root))?),
         DataFormat::List => Arc::new(folder::FolderSource::open_list(std::path::Path::new(&d.root))?),
         DataFormat::Pittsstereo => {

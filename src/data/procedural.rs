@@ -12,6 +12,7 @@
 
 use super::nir::NirModel;
 use super::{PairSource, RawPair};
+use crate::config::Spectrum;
 use crate::io::{Image, Pfm};
 use crate::rng::Rng;
 use anyhow::Result;
@@ -221,6 +222,11 @@ pub fn scene_views(seed: u64, index: u64, w: usize, h: usize) -> SceneViews {
 
 /// One scene as a cross-spectral pair: left VIS (3 channels), right NIR (1 channel), ground truth.
 pub fn scene(seed: u64, index: u64, w: usize, h: usize) -> RawPair {
+    scene_with(seed, index, w, h, Spectrum::Nir)
+}
+
+/// One scene with the right view in the given spectrum (`Vis`: the same-spectrum control).
+pub fn scene_with(seed: u64, index: u64, w: usize, h: usize, right: Spectrum) -> RawPair {
     let v = scene_views(seed, index, w, h);
     let name = format!("proc_{seed}_{index:05}");
     RawPair {
@@ -228,7 +234,10 @@ pub fn scene(seed: u64, index: u64, w: usize, h: usize) -> RawPair {
         left_path: PathBuf::from(format!("<procedural {name} left>")),
         right_path: PathBuf::from(format!("<procedural {name} right>")),
         left: v.left_vis,
-        right: v.right_nir,
+        right: match right {
+            Spectrum::Nir => v.right_nir,
+            Spectrum::Vis => v.right_vis,
+        },
         disp: Some(v.disp),
     }
 }
@@ -239,11 +248,17 @@ pub struct ProceduralSource {
     pub seed: u64,
     pub w: usize,
     pub h: usize,
+    pub right: Spectrum,
 }
 
 impl ProceduralSource {
     pub fn new(count: usize, seed: u64, w: usize, h: usize) -> Self {
-        ProceduralSource { count, seed, w, h }
+        ProceduralSource { count, seed, w, h, right: Spectrum::Nir }
+    }
+
+    pub fn with_right(mut self, right: Spectrum) -> Self {
+        self.right = right;
+        self
     }
 }
 
@@ -255,6 +270,6 @@ impl PairSource for ProceduralSource {
         format!("proc_{}_{i:05}", self.seed)
     }
     fn load(&self, i: usize) -> Result<RawPair> {
-        Ok(scene(self.seed, i as u64, self.w, self.h))
+        Ok(scene_with(self.seed, i as u64, self.w, self.h, self.right))
     }
 }

@@ -42,8 +42,8 @@ pub fn kaiming_conv(p: nn::Path, cin: i64, cout: i64, k: i64, stride: i64) -> nn
     nn::conv2d(p, cin, cout, k, cfg)
 }
 
-/// DispNet's prediction layers pr_k (3x3 -> 2 channels): Kaiming-normal weights scaled by 0.1 and biases
-/// of 1, so that every raw prediction starts near 1 (disparity eta * 1 of the width) instead of half of
+/// DispNet's prediction layers pr_k (3x3 -> 2 channels): Kaiming-normal weights (unscaled) and biases
+/// of 1, so that raw predictions start around 1 (disparity eta * 1 of the width) instead of half of
 /// them starting below the clamp at 0, where they get no gradient. (Our choice: the paper gives no
 /// bias initialisation; METHOD.md notes the fraction-of-width head keeps raw outputs near 1.)
 pub fn prediction_conv(p: nn::Path, cin: i64) -> nn::Conv2D {

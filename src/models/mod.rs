@@ -13,7 +13,7 @@ pub use dispnet::{DispNet, Disparities};
 pub use translator::SpectralTranslator;
 
 use crate::config::{Config, SmnInput, Translator};
-use tch::nn;
+use tch::{nn, Tensor};
 
 /// The three groups of networks that learn together, each in its own VarStore (one optimiser family
 /// per store): the STN (F, G_A, G_B or G_AB, G_BA), the discriminators (D_A, D_B) and the SMN.
@@ -52,6 +52,21 @@ impl Networks {
         };
         let smn = DispNet::new(&smn_vs.root() / "smn", in_ch, m.smn_width, m.eta);
         Networks { stn_vs, disc_vs, smn_vs, stn, d_a, d_b, smn }
+    }
+
+    /// The SMN's disparities for left VIS `a` and right NIR `b` ([N,3,H,W] in [-1, 1]), without gradients:
+    /// the prediction path that inference, validation, `bench` and the sample grids share.
+    pub fn predict(&self, smn_input: SmnInput, a: &Tensor, b: &Tensor) -> Disparities {
+        tch::no_grad(|| {
+            let x = match (smn_input, self.stn.as_ref()) {
+                (SmnInput::Concat, Some(stn)) => {
+                    let (fake_nir_l, fake_vis_r) = stn.translate_both(a, b);
+                    DispNet::prepare_input(&Tensor::cat(&[a, &fake_nir_l], 1), &Tensor::cat(&[&fake_vis_r, b], 1))
+                }
+                _ => DispNet::prepare_input(a, b),
+            };
+            self.smn.forward(&x)
+        })
     }
 
     /// (group name, store) for every group that has variables.

@@ -44,7 +44,8 @@ impl Module for Encoder {
     }
 }
 
-/// Residual blocks, u128, u64, c7s1-3, tanh: the decoder half of a CycleGAN generator.
+/// Residual blocks, u128, u64, c7s1-3, tanh: the decoder half of a CycleGAN generator. With one output
+/// channel (`model.grey_nir`, NIR decoders only) the image is that channel replicated to 3.
 #[derive(Debug)]
 pub struct Decoder {
     res: Vec<ResBlock>,
@@ -54,13 +55,13 @@ pub struct Decoder {
 }
 
 impl Decoder {
-    pub fn new(p: nn::Path, width: f64, blocks: usize) -> Self {
+    pub fn new(p: nn::Path, width: f64, blocks: usize, out_ch: i64) -> Self {
         let (c64, c128, c256) = (ch(64, width), ch(128, width), ch(256, width));
         Decoder {
             res: (0..blocks).map(|i| ResBlock::new(&p / format!("res{i}"), c256)).collect(),
             u1: gauss_upconv(&p / "u128", c256, c128),
             u2: gauss_upconv(&p / "u64", c128, c64),
-            out: NarrowConv::new(&p / "c7s1", c64, 3, 7, 0),
+            out: NarrowConv::new(&p / "c7s1", c64, out_ch, 7, 0),
         }
     }
 }
@@ -74,7 +75,12 @@ impl Module for Decoder {
         y = instance_norm(&self.u1.forward(&y)).relu();
         // Padding before the ReLU (the same values), so that the ReLU and the head keep one tensor.
         y = instance_norm(&self.u2.forward(&y)).reflection_pad2d([3, 3, 3, 3]).relu();
-        self.out.forward(&y).tanh()
+        let img = self.out.forward(&y).tanh();
+        if img.size()[1] == 1 {
+            img.repeat([1, 3, 1, 1])
+        } else {
+            img
+        }
     }
 }
 
@@ -105,20 +111,21 @@ pub struct SpectralTranslator {
 impl SpectralTranslator {
     pub fn new(p: &nn::Path, translator: Translator, m: &ModelConfig) -> Self {
         let w = m.stn_width;
+        let nir_ch = if m.grey_nir { 1 } else { 3 };
         let kind = match translator {
             Translator::Fcyclegan => Kind::FCycle {
                 f: Encoder::new(p / "f", w, m.encoder_res_blocks),
-                g_a: Decoder::new(p / "g_a", w, m.decoder_res_blocks),
-                g_b: Decoder::new(p / "g_b", w, m.decoder_res_blocks),
+                g_a: Decoder::new(p / "g_a", w, m.decoder_res_blocks, 3),
+                g_b: Decoder::new(p / "g_b", w, m.decoder_res_blocks, nir_ch),
             },
             Translator::Cyclegan => Kind::Cycle {
                 g_ab: (
                     Encoder::new(p / "g_ab" / "enc", w, m.cyclegan_res_blocks),
-                    Decoder::new(p / "g_ab" / "dec", w, 0),
+                    Decoder::new(p / "g_ab" / "dec", w, 0, nir_ch),
                 ),
                 g_ba: (
                     Encoder::new(p / "g_ba" / "enc", w, m.cyclegan_res_blocks),
-                    Decoder::new(p / "g_ba" / "dec", w, 0),
+                    Decoder::new(p / "g_ba" / "dec", w, 0, 3),
                 ),
             },
             Translator::None => panic!("SpectralTranslator::new called for translator = none"),

@@ -43,6 +43,7 @@ pub fn tiny_run(dir: &Path, cfg: Config) -> PathBuf {
         seed: 7,
         quiet: true,
         max_steps: None,
+        init: None,
     })
     .expect("tiny training run");
     run

@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# The procedural protocol in the paper's regime (README "Learning to match"): thousands of
+# cross-spectral training pairs from one simulated rig (procedural seed 1, 2,000 scenes at 128x128),
+# validation during training on unseen seed 1000 (50 scenes: it picks the best checkpoint), and the
+# test on unseen seed 2000 (50 scenes), used only for the table. Rows: the two constants, StereoSGBM
+# on the test pairs, Only SMN and the full method (ablate, same seed and budget), and the same-spectrum
+# control (Only SMN trained and tested with the right view in VIS: what matching can reach when the
+# spectra agree).
+# Usage: scripts/protocol.sh [OUT] [extra settings for every row, e.g. --set train.iterations=800]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out="${1:-checkpoints/protocol}"; shift || true
+eval "$(scripts/libtorch.sh --env)"
+cargo build --release --quiet
+bin=target/release/xstereo
+mkdir -p "$out"
+common=(--config configs/cpu-small.toml --set data.procedural_count=2000 --set data.val=procedural
+        --set data.val_seed=1000 --set data.val_count=50 --set train.val_every=100)
+[[ -d "$out/test" ]] || "$bin" simulate procedural --count 50 --size 128x128 --seed 2000 --out "$out/test" >/dev/null
+[[ -d "$out/test_vis" ]] || "$bin" simulate procedural --count 50 --size 128x128 --seed 2000 --right vis \
+  --out "$out/test_vis" >/dev/null
+"$bin" ablate "${common[@]}" "$@" --rows only_smn --rows stnf_smn_aux --eval-data "$out/test" \
+  --out "$out/ablate" --quiet
+ctrl="$out/same_spectrum"
+if [[ -f "$ctrl/config.toml" ]]; then
+  "$bin" train --resume "$ctrl" --quiet
+else
+  "$bin" train "${common[@]}" --overlay configs/ablations/only_smn.toml --set data.procedural_right=vis "$@" \
+    --out "$ctrl" --quiet
+fi
+"$bin" eval --checkpoint "$ctrl/best" --data "$out/test_vis" --json "$out/same_spectrum.json" >/dev/null
+venv="${XSTEREO_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/xstereo}/sgbm-venv"
+if [[ ! -x "$venv/bin/python" ]] || ! "$venv/bin/python" -c 'import cv2' 2>/dev/null; then
+  python3 -m venv "$venv"
+  "$venv/bin/pip" install --quiet opencv-python-headless numpy
+fi
+"$venv/bin/python" scripts/sgbm.py "$out/test" > "$out/sgbm_nir.json"
+"$venv/bin/python" scripts/sgbm.py "$out/test_vis" > "$out/sgbm_vis.json"
+python3 - "$out" <<'PY'
+import csv, json, sys
+out = sys.argv[1]
+rows = list(csv.DictReader(open(f"{out}/ablate/ablation.csv")))
+lines = ["| Method | right view | test EPE (px) | bad-2 (%) | bad-3 (%) | matching |", "|---|---|---|---|---|---|"]
+for r in rows:
+    lines.append(f"| {r['method']} | NIR | {float(r['mean EPE']):.2f} | {float(r['mean bad-2']):.1f} | "
+                 f"{float(r['mean bad-3']):.1f} | {r['matching']} |")
+oracle = next(float(r["mean EPE"]) for r in rows if r["row"] == "const_oracle")
+def row(name, right, m):
+    ok = "yes" if m["epe"] < oracle else "no"
+    lines.append(f"| {name} | {right} | {m['epe']:.2f} | {m['bad2']:.1f} | {m['bad3']:.1f} | {ok} |")
+row("StereoSGBM", "NIR", json.load(open(f"{out}/sgbm_nir.json"))["mean"])
+row("StereoSGBM", "VIS (same spectrum)", json.load(open(f"{out}/sgbm_vis.json"))["mean"])
+row("Only SMN, same-spectrum control", "VIS (same spectrum)", json.load(open(f"{out}/same_spectrum.json"))["mean"])
+open(f"{out}/protocol.md", "w").write("\n".join(lines) + "\n")
+print("\n".join(lines))
+PY
+echo "table: $out/protocol.md"

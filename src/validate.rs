@@ -1,0 +1,236 @@
+//! Validation during training: the instruments that tell "learned the mean" from "matches", and a
+//! translator that translates from one that does not.
+//!
+//! - Matching: the pairs of `data.val` (procedural scenes of their own seed, a folder or list with
+//!   `disp.pfm`, or a PittsStereo tree with keypoints) go through `eval`'s own code with the trainer's
+//!   networks: EPE, RMSE, bad-1/2/3 (PittsStereo: per-class RMSE and Mean). Beside them, once, the two
+//!   constants every learned row must beat: the untrained network's output and each pair's mean true
+//!   disparity (an oracle).
+//! - Translation: fake NIR G_B(F(VIS)) against a real or exactly known NIR image of the same view, as
+//!   L1 and SSIM at the networks' input size. Sources: the pixel-aligned real RGB/NIR pairs of
+//!   `data.translation_root`, and for procedural validation the scenes' own NIR rendering of the left
+//!   view. The grey image and (for the real pairs) the fitted cubic RGB->NIR model are scored alike,
+//!   once, as the references a translator must beat.
+//!
+//! Every value is a flat `(name, number)` so that it goes into `metrics.jsonl` and the curves as is.
+
+use crate::config::{Config, ValFormat};
+use crate::data::folder::FolderSource;
+use crate::data::nir::NirModel;
+use crate::data::pitts::PittsSource;
+use crate::data::procedural::{scene_views, ProceduralSource};
+use crate::data::PairSource;
+use crate::eval::{dense_metrics, eval_dense, eval_pitts, mean_dense, DenseMetrics};
+use crate::infer;
+use crate::io::{read_image, Image, Pfm};
+use crate::losses;
+use crate::models::Networks;
+use anyhow::{bail, Context, Result};
+use std::path::Path;
+use std::sync::Arc;
+use tch::{Device, Kind};
+
+/// A VIS image and the NIR image of the same view (one channel), both at the networks' input size.
+pub struct AlignedPair {
+    pub vis: Image,
+    pub nir: Image,
+}
+
+pub enum Matching {
+    Dense(Arc<dyn PairSource>),
+    Pitts(PittsSource),
+}
+
+pub struct Validator {
+    pub matching: Option<Matching>,
+    /// Real aligned RGB/NIR pairs (`data.translation_root`).
+    pub aligned: Vec<AlignedPair>,
+    /// Procedural validation scenes: left VIS and its exact NIR rendering.
+    pub procedural: Vec<AlignedPair>,
+    /// Reference scores computed once (constants, grey, cubic model).
+    pub references: Vec<(String, f64)>,
+}
+
+/// The metric names of a dense report, prefixed.
+pub fn dense_values(prefix: &str, m: &DenseMetrics) -> Vec<(String, f64)> {
+    vec![
+        (format!("{prefix}_epe"), m.epe),
+        (format!("{prefix}_rmse"), m.rmse),
+        (format!("{prefix}_bad1"), m.bad1),
+        (format!("{prefix}_bad2"), m.bad2),
+        (format!("{prefix}_bad3"), m.bad3),
+    ]
+}
+
+/// Mean L1 and mean SSIM (5x5) of two one-channel images of the same size, in [0, 1].
+pub fn image_scores(a: &Image, b: &Image) -> (f64, f64) {
+    let (ta, tb) = (a.to_tensor(), b.to_tensor());
+    let l1 = losses::l1(&ta, &tb).double_value(&[]);
+    let ssim = losses::ssim(&ta, &tb, 5).mean(Kind::Float).double_value(&[]);
+    (l1, ssim)
+}
+
+/// Reads up to `max` pixel-aligned pairs `<key>_rgb.*` / `<key>_nir.*` from `root`, resized to w x h.
+pub fn read_aligned(root: &Path, max: usize, w: usize, h: usize) -> Result<Vec<AlignedPair>> {
+    let mut keys: Vec<(String, std::path::PathBuf)> = std::fs::read_dir(root)
+        .with_context(|| format!("data.translation_root: cannot list {}", root.display()))?
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().to_string();
+            let (stem, _) = name.rsplit_once('.')?;
+            stem.strip_suffix("_rgb").map(|k| (k.to_string(), e.path()))
+        })
+        .collect();
+    keys.sort();
+    let mut out = vec![];
+    for (key, rgb_path) in keys.into_iter().take(max) {
+        let ext = rgb_path.extension().map(|e| e.to_string_lossy().to_string()).unwrap_or_default();
+        let nir_path = root.join(format!("{key}_nir.{ext}"));
+        let vis = read_image(&rgb_path)?;
+        let nir = read_image(&nir_path).with_context(|| format!("the NIR image of aligned pair {key}"))?;
+        if (vis.w, vis.h) != (nir.w, nir.h) {
+            bail!("{} is {}x{} but {} is {}x{}", rgb_path.display(), vis.w, vis.h, nir_path.display(), nir.w, nir.h);
+        }
+        if vis.c != 3 {
+            bail!("{}: {} channels (expected colour)", rgb_path.display(), vis.c);
+        }
+        out.push(AlignedPair { vis: vis.resize(w, h), nir: nir.to_grey().resize(w, h) });
+    }
+    if out.is_empty() {
+        bail!("data.translation_root {}: no <key>_rgb.* / <key>_nir.* pairs", root.display());
+    }
+    Ok(out)
+}
+
+/// (L1, SSIM) means of `f(vis)` against the NIR over the pairs.
+fn score_pairs(pairs: &[AlignedPair], mut f: impl FnMut(&Image) -> Result<Image>) -> Result<(f64, f64)> {
+    let (mut l1, mut ssim) = (0.0, 0.0);
+    for p in pairs {
+        let (a, b) = image_scores(&f(&p.vis)?, &p.nir);
+        l1 += a;
+        ssim += b;
+    }
+    let n = pairs.len().max(1) as f64;
+    Ok((l1 / n, ssim / n))
+}
+
+impl Validator {
+    /// The validator the config asks for (None when `data.val` is none and no translation root is set).
+    pub fn open(cfg: &Config) -> Result<Option<Validator>> {
+        let d = &cfg.data;
+        let (w, h) = (d.width as usize, d.height as usize);
+        let matching = match d.val {
+            ValFormat::None => None,
+            ValFormat::Procedural => Some(Matching::Dense(Arc::new(
+                ProceduralSource::new(d.val_count, d.val_seed, w, h).with_right(d.procedural_right),
+            ))),
+            ValFormat::Folder => Some(Matching::Dense(Arc::new(FolderSource::open(Path::new(&d.val_root))?))),
+            ValFormat::List => Some(Matching::Dense(Arc::new(FolderSource::open_list(Path::new(&d.val_root))?))),
+            ValFormat::Pittsstereo => Some(Matching::Pitts(PittsSource::open(Path::new(&d.val_root), None, true)?)),
+        };
+        let aligned = if d.translation_root.is_empty() {
+            vec![]
+        } else {
+            read_aligned(Path::new(&d.translation_root), d.translation_count, w, h)?
+        };
+        let procedural = if d.val == ValFormat::Procedural {
+            (0..d.val_count.min(d.translation_count) as u64)
+                .map(|i| {
+                    let v = scene_views(d.val_seed, i, w, h);
+                    AlignedPair { vis: v.left_vis, nir: v.left_nir }
+                })
+                .collect()
+        } else {
+            vec![]
+        };
+        if matching.is_none() && aligned.is_empty() {
+            return Ok(None);
+        }
+        let mut v = Validator { matching, aligned, procedural, references: vec![] };
+        v.references = v.reference_scores(cfg)?;
+        Ok(Some(v))
+    }
+
+    /// The constants and the grey / cubic translations, scored once.
+    fn reference_scores(&self, cfg: &Config) -> Result<Vec<(String, f64)>> {
+        let mut out = vec![];
+        if let Some(Matching::Dense(src)) = &self.matching {
+            // The untrained network's output: eta * 1 of the width everywhere (raw predictions start
+            // at their bias of 1), in pixels of each pair; and each pair's mean true disparity.
+            let frac = cfg.model.eta.clamp(0.0, 1.0) as f32;
+            let untrained =
+                eval_dense(src.as_ref(), |p| Ok(constant(p.left.w, p.left.h, frac * p.left.w as f32)), || {})?;
+            out.extend(dense_values("const_untrained", &untrained.mean));
+            let mut oracle = vec![];
+            for i in 0..src.len() {
+                let p = src.load(i)?;
+                if let Some(gt) = &p.disp {
+                    let finite: Vec<f64> = gt.data.iter().filter(|v| v.is_finite()).map(|&v| v as f64).collect();
+                    let mean = finite.iter().sum::<f64>() / finite.len().max(1) as f64;
+                    oracle.push(dense_metrics(&constant(gt.w, gt.h, mean as f32).data, &gt.data));
+                }
+            }
+            if !oracle.is_empty() {
+                out.extend(dense_values("const_oracle", &mean_dense(&oracle)));
+            }
+        }
+        let grey = |v: &Image| Ok(v.to_grey());
+        if !self.aligned.is_empty() {
+            let (l1, ssim) = score_pairs(&self.aligned, grey)?;
+            out.extend([("trans_real_l1_grey".into(), l1), ("trans_real_ssim_grey".into(), ssim)]);
+            let cubic = NirModel::default();
+            let (l1, ssim) = score_pairs(&self.aligned, |v| Ok(cubic.render(v)))?;
+            out.extend([("trans_real_l1_cubic".into(), l1), ("trans_real_ssim_cubic".into(), ssim)]);
+        }
+        if !self.procedural.is_empty() {
+            let (l1, ssim) = score_pairs(&self.procedural, grey)?;
+            out.extend([("trans_proc_l1_grey".into(), l1), ("trans_proc_ssim_grey".into(), ssim)]);
+        }
+        Ok(out)
+    }
+
+    /// Scores the networks: matching metrics (`val_*`) and translation metrics (`trans_*`).
+    pub fn run(&self, nets: &Networks, cfg: &Config, device: Device) -> Result<Vec<(String, f64)>> {
+        let mut out = vec![];
+        let predict = |p: &crate::data::RawPair| infer::disparity(nets, cfg, device, &p.left, &p.right);
+        match &self.matching {
+            Some(Matching::Dense(src)) => {
+                let r = eval_dense(src.as_ref(), predict, || {})?;
+                out.extend(dense_values("val", &r.mean));
+            }
+            Some(Matching::Pitts(src)) => {
+                let r = eval_pitts(src, predict, || {})?;
+                for (name, rmse, n) in &r.classes {
+                    if *n > 0 {
+                        out.push((format!("val_rmse_{}", name.to_lowercase()), *rmse));
+                    }
+                }
+                out.push(("val_mean_rmse".into(), r.mean));
+            }
+            None => {}
+        }
+        if nets.stn.is_some() {
+            let fake = |v: &Image| -> Result<Image> {
+                Ok(infer::fake_nir(nets, cfg, device, v)?.expect("the networks have a translator"))
+            };
+            if !self.aligned.is_empty() {
+                let (l1, ssim) = score_pairs(&self.aligned, fake)?;
+                out.extend([("trans_real_l1".into(), l1), ("trans_real_ssim".into(), ssim)]);
+            }
+            if !self.procedural.is_empty() {
+                let (l1, ssim) = score_pairs(&self.procedural, fake)?;
+                out.extend([("trans_proc_l1".into(), l1), ("trans_proc_ssim".into(), ssim)]);
+            }
+        }
+        Ok(out)
+    }
+
+    /// The headline number that picks the best checkpoint (lower is better): EPE, or the PittsStereo Mean.
+    pub fn score(values: &[(String, f64)]) -> Option<f64> {
+        values.iter().find(|(k, _)| k == "val_epe" || k == "val_mean_rmse").map(|v| v.1)
+    }
+}
+
+fn constant(w: usize, h: usize, v: f32) -> Pfm {
+    Pfm::grey(w, h, vec![v; w * h])
+}
