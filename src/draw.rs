@@ -215,41 +215,100 @@ pub fn image_grid(columns: &[&str], rows: &[Vec<Image>]) -> Canvas {
     cv
 }
 
-/// Loss curves: one small panel per series (name, points (step, value)), with its title and range.
-pub fn plot_curves(series: &[(String, Vec<(f64, f64)>)]) -> Canvas {
-    let (pw, ph) = (360usize, 160usize);
+/// Centred moving average over `window` points (shrinking at the ends), for curves over noisy losses.
+pub fn smooth(values: &[f64], window: usize) -> Vec<f64> {
+    let half = window / 2;
+    (0..values.len())
+        .map(|i| {
+            let (lo, hi) = (i.saturating_sub(half), (i + half + 1).min(values.len()));
+            values[lo..hi].iter().sum::<f64>() / (hi - lo) as f64
+        })
+        .collect()
+}
+
+/// Loss and validation curves: one panel per series (name, points (step, value)), with axes, five
+/// ticks on each with their values, the raw points in a light shade and their moving average over it
+/// (window 1/15 of the points), the end of the warm-up as a dashed line where `warmup_end` is given,
+/// and reference levels (`refs`: series name -> (label, value)) as dashed horizontal lines.
+pub fn plot_curves(
+    series: &[(String, Vec<(f64, f64)>)],
+    warmup_end: Option<f64>,
+    refs: &std::collections::BTreeMap<String, Vec<(String, f64)>>,
+) -> Canvas {
+    let (pw, ph) = (380usize, 190usize);
     let cols = 3usize;
     let rows = series.len().div_ceil(cols).max(1);
     let mut cv = Canvas::new(cols * pw, rows * ph, [255, 255, 255]);
     let colours = [[31, 119, 180], [214, 39, 40], [44, 160, 44], [148, 103, 189], [255, 127, 14], [23, 190, 207]];
+    let (axis, grid, ink) = ([90, 90, 90], [232, 232, 232], [0, 0, 0]);
     for (k, (name, pts)) in series.iter().enumerate() {
         let (ox, oy) = (((k % cols) * pw) as f64, ((k / cols) * ph) as f64);
-        let (l, r, t, b) = (ox + 44.0, ox + pw as f64 - 10.0, oy + 18.0, oy + ph as f64 - 16.0);
-        cv.text(ox as i64 + 44, oy as i64 + 4, name, 2, [0, 0, 0]);
-        cv.line(l, b, r, b, [120, 120, 120]);
-        cv.line(l, t, l, b, [120, 120, 120]);
+        let (l, r, t, b) = (ox + 56.0, ox + pw as f64 - 12.0, oy + 20.0, oy + ph as f64 - 30.0);
+        cv.text(l as i64, oy as i64 + 4, name, 2, ink);
         let finite: Vec<&(f64, f64)> = pts.iter().filter(|p| p.1.is_finite()).collect();
+        let levels = refs.get(name).cloned().unwrap_or_default();
         if finite.is_empty() {
+            cv.line(l, b, r, b, axis);
+            cv.line(l, t, l, b, axis);
             continue;
         }
         let (x0, x1) = (finite[0].0, finite[finite.len() - 1].0.max(finite[0].0 + 1.0));
-        let (mut y0, mut y1) =
-            finite.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)));
+        let (mut y0, mut y1) = finite
+            .iter()
+            .map(|p| p.1)
+            .chain(levels.iter().map(|v| v.1).filter(|v| v.is_finite()))
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
         if y1 - y0 < 1e-12 {
             y0 -= 0.5;
             y1 += 0.5;
         }
-        cv.text(ox as i64 + 2, t as i64, &short(y1), 1, [0, 0, 0]);
-        cv.text(ox as i64 + 2, b as i64 - 5, &short(y0), 1, [0, 0, 0]);
-        cv.text(l as i64, b as i64 + 4, &format!("{}", x0 as i64), 1, [0, 0, 0]);
-        let last = format!("{}", x1 as i64);
-        cv.text(r as i64 - text_width(&last, 1), b as i64 + 4, &last, 1, [0, 0, 0]);
-        let px = |p: &(f64, f64)| (l + (p.0 - x0) / (x1 - x0) * (r - l), b - (p.1 - y0) / (y1 - y0) * (b - t));
-        let c = colours[k % colours.len()];
-        for wnd in finite.windows(2) {
-            let (a, bb) = (px(wnd[0]), px(wnd[1]));
-            cv.line(a.0, a.1, bb.0, bb.1, c);
+        let px = |x: f64, y: f64| (l + (x - x0) / (x1 - x0) * (r - l), b - (y - y0) / (y1 - y0) * (b - t));
+        for i in 0..5 {
+            let f = i as f64 / 4.0;
+            let (gy, gx) = (b - f * (b - t), l + f * (r - l));
+            cv.line(l, gy, r, gy, grid);
+            cv.line(l - 4.0, gy, l, gy, axis);
+            let yl = short(y0 + f * (y1 - y0));
+            cv.text(l as i64 - 6 - text_width(&yl, 1), gy as i64 - 2, &yl, 1, ink);
+            cv.line(gx, b, gx, b + 4.0, axis);
+            let xl = format!("{}", (x0 + f * (x1 - x0)).round() as i64);
+            cv.text(gx as i64 - text_width(&xl, 1) / 2, b as i64 + 7, &xl, 1, ink);
         }
+        cv.text(r as i64 - text_width("STEP", 1), b as i64 + 16, "STEP", 1, axis);
+        cv.line(l, b, r, b, axis);
+        cv.line(l, t, l, b, axis);
+        if let Some(wx) = warmup_end.filter(|w| *w > x0 && *w < x1) {
+            let (x, _) = px(wx, y0);
+            for seg in 0..((b - t) / 6.0) as i64 {
+                let ya = t + seg as f64 * 6.0;
+                cv.line(x, ya, x, ya + 3.0, axis);
+            }
+            cv.text(x as i64 + 3, t as i64 + 2, "WARM-UP", 1, axis);
+        }
+        for (label, v) in levels.iter().filter(|v| v.1.is_finite()) {
+            let (_, y) = px(x0, *v);
+            for seg in 0..((r - l) / 8.0) as i64 {
+                let xa = l + seg as f64 * 8.0;
+                cv.line(xa, y, xa + 4.0, y, [150, 150, 150]);
+            }
+            cv.text(r as i64 - text_width(label, 1), y as i64 - 7, label, 1, [110, 110, 110]);
+        }
+        let c = colours[k % colours.len()];
+        let light = c.map(|v| ((v as u16 + 2 * 255) / 3) as u8);
+        let line = |cv: &mut Canvas, ys: &[f64], col: [u8; 3]| {
+            for (i, wnd) in finite.windows(2).enumerate() {
+                let (a, bb) = (px(wnd[0].0, ys[i]), px(wnd[1].0, ys[i + 1]));
+                cv.line(a.0, a.1, bb.0, bb.1, col);
+            }
+        };
+        let raw: Vec<f64> = finite.iter().map(|p| p.1).collect();
+        if raw.len() == 1 {
+            let (x, y) = px(finite[0].0, raw[0]);
+            cv.fill(x as i64 - 2, y as i64 - 2, 5, 5, c);
+            continue;
+        }
+        line(&mut cv, &raw, light);
+        line(&mut cv, &smooth(&raw, (raw.len() / 15).max(1)), c);
     }
     cv
 }

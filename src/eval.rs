@@ -16,13 +16,15 @@ pub struct DenseMetrics {
     pub bad1: f64,
     pub bad2: f64,
     pub bad3: f64,
+    /// KITTI's D1: percent of pixels whose error exceeds both 3 px and 5 % of the true disparity.
+    pub d1: f64,
     /// Pixels with ground truth.
     pub valid: usize,
 }
 
 /// Metrics over the pixels where the ground truth is finite (bad-N in percent).
 pub fn dense_metrics(pred: &[f32], gt: &[f32]) -> DenseMetrics {
-    let (mut se, mut ae, mut b1, mut b2, mut b3, mut n) = (0f64, 0f64, 0usize, 0usize, 0usize, 0usize);
+    let (mut se, mut ae, mut b1, mut b2, mut b3, mut d1, mut n) = (0f64, 0f64, 0usize, 0usize, 0usize, 0usize, 0usize);
     for (&p, &g) in pred.iter().zip(gt) {
         if !g.is_finite() {
             continue;
@@ -34,6 +36,7 @@ pub fn dense_metrics(pred: &[f32], gt: &[f32]) -> DenseMetrics {
         b1 += (e > 1.0) as usize;
         b2 += (e > 2.0) as usize;
         b3 += (e > 3.0) as usize;
+        d1 += (e > 3.0 && e > 0.05 * (g as f64).abs()) as usize;
         n += 1;
     }
     let nf = n.max(1) as f64;
@@ -43,6 +46,7 @@ pub fn dense_metrics(pred: &[f32], gt: &[f32]) -> DenseMetrics {
         bad1: 100.0 * b1 as f64 / nf,
         bad2: 100.0 * b2 as f64 / nf,
         bad3: 100.0 * b3 as f64 / nf,
+        d1: 100.0 * d1 as f64 / nf,
         valid: n,
     }
 }
@@ -64,6 +68,7 @@ pub fn mean_dense(ms: &[DenseMetrics]) -> DenseMetrics {
         bad1: avg(|m| m.bad1),
         bad2: avg(|m| m.bad2),
         bad3: avg(|m| m.bad3),
+        d1: avg(|m| m.d1),
         valid: ms.iter().map(|m| m.valid).sum(),
     }
 }
@@ -184,11 +189,11 @@ pub fn material_markdown(name: &str, r: &MaterialReport) -> String {
 }
 
 pub fn dense_markdown(r: &DenseReport) -> String {
-    let mut s = String::from("| Scene | RMSE (px) | EPE (px) | bad-1 (%) | bad-2 (%) | bad-3 (%) | valid px |\n|---|---|---|---|---|---|---|\n");
+    let mut s = String::from("| Scene | RMSE (px) | EPE (px) | bad-1 (%) | bad-2 (%) | bad-3 (%) | D1 (%) | valid px |\n|---|---|---|---|---|---|---|---|\n");
     let row = |n: &str, m: &DenseMetrics| {
         format!(
-            "| {n} | {:.2} | {:.2} | {:.1} | {:.1} | {:.1} | {} |\n",
-            m.rmse, m.epe, m.bad1, m.bad2, m.bad3, m.valid
+            "| {n} | {:.2} | {:.2} | {:.1} | {:.1} | {:.1} | {:.1} | {} |\n",
+            m.rmse, m.epe, m.bad1, m.bad2, m.bad3, m.d1, m.valid
         )
     };
     for (n, m) in &r.scenes {

@@ -10,7 +10,7 @@ use crate::io::{Image, Pfm};
 use crate::models::Networks;
 use anyhow::{bail, Result};
 use std::path::{Path, PathBuf};
-use tch::Device;
+use tch::{Device, Tensor};
 
 pub struct Model {
     pub cfg: Config,
@@ -39,6 +39,11 @@ impl Model {
         disparity(&self.nets, &self.cfg, self.device, left, right)
     }
 
+    /// Left and right disparities in pixels of the input image (the right one for the confidence).
+    pub fn disparity_lr(&self, left: &Image, right: &Image) -> Result<(Pfm, Pfm)> {
+        disparity_lr(&self.nets, &self.cfg, self.device, left, right)
+    }
+
     pub fn disparity_pair(&self, p: &RawPair) -> Result<Pfm> {
         self.disparity(&p.left, &p.right)
             .map_err(|e| e.context(format!("pair {} / {}", p.left_path.display(), p.right_path.display())))
@@ -48,6 +53,12 @@ impl Model {
 /// Left disparity of a pair in pixels of the input image, at the input's size, from networks `nets`
 /// trained under `cfg` (the model of a checkpoint, or the trainer's during validation).
 pub fn disparity(nets: &Networks, cfg: &Config, device: Device, left: &Image, right: &Image) -> Result<Pfm> {
+    Ok(disparity_lr(nets, cfg, device, left, right)?.0)
+}
+
+/// The left and the right disparity (channel 1 of the SMN's finest prediction), both in pixels of the
+/// input image and at its size.
+pub fn disparity_lr(nets: &Networks, cfg: &Config, device: Device, left: &Image, right: &Image) -> Result<(Pfm, Pfm)> {
     if (left.w, left.h) != (right.w, right.h) {
         bail!("left is {}x{} but right is {}x{}", left.w, left.h, right.w, right.h);
     }
@@ -62,12 +73,14 @@ pub fn disparity(nets: &Networks, cfg: &Config, device: Device, left: &Image, ri
     let disp = nets.predict(cfg.model.smn_input, &a, &b);
     // The SMN predicts a fraction of the width of the tensors it was trained on (the crop, if any).
     let train_w = cfg.input_size().0 as f64;
-    let px = tch::no_grad(|| {
-        disp.left(0).upsample_bilinear2d([left.h as i64, left.w as i64], false, None, None)
-            * (train_w * left.w as f64 / w as f64)
-    });
-    let img = Image::from_tensor(&px.squeeze_dim(0))?;
-    Ok(Pfm::grey(left.w, left.h, img.data))
+    let px = |d: Tensor| -> Result<Pfm> {
+        let t = tch::no_grad(|| {
+            d.upsample_bilinear2d([left.h as i64, left.w as i64], false, None, None)
+                * (train_w * left.w as f64 / w as f64)
+        });
+        Ok(Pfm::grey(left.w, left.h, Image::from_tensor(&t.squeeze_dim(0))?.data))
+    };
+    Ok((px(disp.left(0))?, px(disp.right(0))?))
 }
 
 /// The fake NIR G_B(F(I)) of a VIS image, at the image's size, in [0, 1] (one channel), run at the

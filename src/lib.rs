@@ -21,6 +21,7 @@ pub mod infer;
 pub mod io;
 pub mod losses;
 pub mod models;
+pub mod outputs;
 pub mod pool;
 pub mod rng;
 pub mod run;

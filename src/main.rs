@@ -5,7 +5,7 @@ use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 use xstereo::config::{Config, DataFormat, Spectrum};
-use xstereo::{ablate, bench, data, device, draw, eval, infer, io, run, simulate, summary};
+use xstereo::{ablate, bench, data, device, draw, eval, infer, io, outputs, run, simulate, summary};
 
 #[derive(Parser)]
 #[command(
@@ -105,9 +105,12 @@ enum Cmd {
         /// List file of `left right` lines: infer every pair.
         #[arg(long)]
         list: Option<PathBuf>,
-        /// Output folder for --folder / --list (one <name>.pfm and <name>.png each).
+        /// Output folder for --folder / --list (one <name>.pfm and <name>.png each; every output option
+        /// below then names a suffix: `--depth depth.pfm` writes <name>.depth.pfm).
         #[arg(long)]
         out_dir: Option<PathBuf>,
+        #[command(flatten)]
+        extra: Box<OutputArgs>,
     },
     /// Evaluate a checkpoint: per-material RMSE (PittsStereo) or dense RMSE, EPE, bad-1/2/3.
     Eval {
@@ -206,6 +209,82 @@ enum SimCmd {
     },
 }
 
+/// The outputs stereo users feed disparity into (README "Using the output").
+#[derive(Args, Debug, Clone, Default)]
+struct OutputArgs {
+    /// Depth f * B / (d + doffs) in the baseline's units as PFM (+inf where invalid).
+    #[arg(long)]
+    depth: Option<PathBuf>,
+    /// Depth as a 16-bit PNG in millimetres (the baseline in metres; 0 = invalid).
+    #[arg(long)]
+    depth_png: Option<PathBuf>,
+    /// Focal length in pixels of the input images (for depth and point clouds).
+    #[arg(long)]
+    focal: Option<f64>,
+    /// Baseline (its unit is the depth's).
+    #[arg(long)]
+    baseline: Option<f64>,
+    /// Difference of the principal points' x (Middlebury's doffs).
+    #[arg(long, default_value_t = 0.0)]
+    doffs: f64,
+    /// Middlebury calib.txt in place of --focal, --baseline, --doffs (baseline in mm, so depth in mm).
+    #[arg(long)]
+    calib: Option<PathBuf>,
+    /// Principal point (default: the image centre) for --ply.
+    #[arg(long)]
+    cx: Option<f64>,
+    #[arg(long)]
+    cy: Option<f64>,
+    /// Per-pixel confidence in [0, 1] from the left-right consistency of the SMN's two disparities, as
+    /// PFM (and a picture beside it, .png).
+    #[arg(long)]
+    confidence: Option<PathBuf>,
+    /// Write +inf into the disparity (and depth) where the confidence is below this.
+    #[arg(long)]
+    mask_below: Option<f32>,
+    /// KITTI's 16-bit PNG disparity (value = d * 256, 0 = invalid).
+    #[arg(long)]
+    kitti: Option<PathBuf>,
+    /// A coloured binary PLY point cloud (needs the focal length and baseline).
+    #[arg(long)]
+    ply: Option<PathBuf>,
+}
+
+impl OutputArgs {
+    fn calib(&self) -> Result<Option<outputs::Calib>> {
+        let mut c = match (&self.calib, self.focal, self.baseline) {
+            (Some(p), _, _) => outputs::Calib::read_middlebury(p)?,
+            (None, Some(focal), Some(baseline)) => {
+                outputs::Calib { focal, baseline, doffs: self.doffs, cx: None, cy: None }
+            }
+            (None, None, None) => return Ok(None),
+            _ => bail!("depth needs --focal and --baseline together (or --calib FILE)"),
+        };
+        c.cx = self.cx.or(c.cx);
+        c.cy = self.cy.or(c.cy);
+        Ok(Some(c))
+    }
+
+    fn needs_depth(&self) -> bool {
+        self.depth.is_some() || self.depth_png.is_some() || self.ply.is_some()
+    }
+
+    /// In folder mode each option names a suffix: `<dir>/<name>.<suffix>`.
+    fn in_folder(&self, dir: &Path, name: &str) -> OutputArgs {
+        let at = |p: &Option<PathBuf>| {
+            p.as_ref().map(|s| dir.join(format!("{name}.{}", s.file_name().unwrap_or_default().to_string_lossy())))
+        };
+        OutputArgs {
+            depth: at(&self.depth),
+            depth_png: at(&self.depth_png),
+            confidence: at(&self.confidence),
+            kitti: at(&self.kitti),
+            ply: at(&self.ply),
+            ..self.clone()
+        }
+    }
+}
+
 fn parse_spectrum(s: &str) -> Result<Spectrum> {
     Ok(match s {
         "nir" => Spectrum::Nir,
@@ -252,6 +331,7 @@ fn write_outputs(
     right: &Path,
     out: &Path,
     png: Option<&Path>,
+    extra: &OutputArgs,
 ) -> Result<(f32, f32)> {
     let l = io::read_image(left)?;
     let r = io::read_image(right)?;
@@ -266,11 +346,41 @@ fn write_outputs(
             r.h
         );
     }
-    let d = model.disparity(&l, &r).with_context(|| format!("pair {} / {}", left.display(), right.display()))?;
+    let calib = extra.calib()?;
+    if extra.needs_depth() && calib.is_none() {
+        bail!("--depth, --depth-png and --ply need --focal F --baseline B (or --calib calib.txt)");
+    }
+    let pair = || format!("pair {} / {}", left.display(), right.display());
+    let (mut d, d_r) = model.disparity_lr(&l, &r).with_context(pair)?;
+    if extra.confidence.is_some() || extra.mask_below.is_some() {
+        let conf = outputs::lr_confidence(&d, &d_r, 1.0);
+        if let Some(p) = &extra.confidence {
+            io::write_pfm(p, &conf)?;
+            draw::disparity_picture(&conf.data, conf.w, conf.h, (0.0, 1.0)).save(&p.with_extension("png"))?;
+        }
+        if let Some(t) = extra.mask_below {
+            d = outputs::mask_below(&d, &conf, t);
+        }
+    }
     io::write_pfm(out, &d)?;
     let range = draw::finite_range(&d.data);
     if let Some(p) = png {
         draw::disparity_picture(&d.data, d.w, d.h, range).save(p)?;
+    }
+    if let Some(p) = &extra.kitti {
+        outputs::write_kitti_png(p, &d)?;
+    }
+    if let Some(c) = &calib {
+        let z = outputs::depth(&d, c);
+        if let Some(p) = &extra.depth {
+            io::write_pfm(p, &z)?;
+        }
+        if let Some(p) = &extra.depth_png {
+            outputs::write_u16_png(p, z.w, z.h, outputs::depth_png_values(&z))?;
+        }
+        if let Some(p) = &extra.ply {
+            outputs::write_ply(p, &z, &l, c)?;
+        }
     }
     Ok(range)
 }
@@ -363,12 +473,12 @@ fn run_cli(cli: Cli) -> Result<()> {
             })?;
             println!("{}", ckpt.display());
         }
-        Cmd::Infer { left, right, output, png, checkpoint, folder, list, out_dir } => {
+        Cmd::Infer { left, right, output, png, checkpoint, folder, list, out_dir, extra } => {
             let model = infer::Model::load(&checkpoint, dev()?)?;
             tracing::info!("checkpoint {}", model.checkpoint.display());
             if let (Some(l), Some(r)) = (&left, &right) {
                 let out = output.context("infer LEFT RIGHT needs -o OUT.pfm")?;
-                let range = write_outputs(&model, l, r, &out, png.as_deref())?;
+                let range = write_outputs(&model, l, r, &out, png.as_deref(), &extra)?;
                 println!(
                     "disparity written to {} (range {:.2} to {:.2} px){}",
                     out.display(),
@@ -391,6 +501,7 @@ fn run_cli(cli: Cli) -> Result<()> {
                         &e.right,
                         &out_dir.join(format!("{}.pfm", e.name)),
                         Some(&out_dir.join(format!("{}.png", e.name))),
+                        &extra.in_folder(&out_dir, &e.name),
                     )?;
                     b.inc(1);
                 }

@@ -361,15 +361,36 @@ pub fn sample_grid(trainer: &Trainer, a: &Tensor, b: &Tensor) -> Result<draw::Ca
 pub fn plot_metrics(run: &Path) -> Result<PathBuf> {
     let text = std::fs::read_to_string(run.join(METRICS_FILE))?;
     let mut names: Vec<String> = vec![];
+    let mut warmup_end = None;
+    let mut refs: std::collections::BTreeMap<String, Vec<(String, f64)>> = Default::default();
     let mut series: std::collections::BTreeMap<String, Vec<(f64, f64)>> = Default::default();
     for line in text.lines() {
         let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
             continue;
         };
         if v["kind"] == "reference" {
+            // const_untrained_epe -> a level "UNTRAINED" on val_epe; trans_proc_l1_grey -> "GREY" on trans_proc_l1.
+            for (k, x) in v.as_object().into_iter().flatten() {
+                let Some(x) = x.as_f64() else { continue };
+                let (target, label) = if let Some(m) = k.strip_prefix("const_untrained_") {
+                    (format!("val_{m}"), "UNTRAINED")
+                } else if let Some(m) = k.strip_prefix("const_oracle_") {
+                    (format!("val_{m}"), "ORACLE CONSTANT")
+                } else if let Some(t) = k.strip_suffix("_grey") {
+                    (t.to_string(), "GREY")
+                } else if let Some(t) = k.strip_suffix("_cubic") {
+                    (t.to_string(), "CUBIC MODEL")
+                } else {
+                    continue;
+                };
+                refs.entry(target).or_default().push((label.to_string(), x));
+            }
             continue;
         }
         let step = v["step"].as_f64().unwrap_or(0.0);
+        if v["phase"] == "warmup" {
+            warmup_end = Some(warmup_end.unwrap_or(0.0f64).max(step));
+        }
         if let Some(obj) = v.as_object() {
             for (k, val) in obj {
                 if ["step", "epoch", "phase", "kind", "lr", "smn_lr", "steps_s", "data_wait_s", "sec_per_step"]
@@ -389,6 +410,6 @@ pub fn plot_metrics(run: &Path) -> Result<PathBuf> {
     let list: Vec<(String, Vec<(f64, f64)>)> =
         names.iter().map(|n| (n.clone(), series.remove(n).unwrap_or_default())).collect();
     let path = run.join("loss_curves.png");
-    draw::plot_curves(&list).save(&path)?;
+    draw::plot_curves(&list, warmup_end, &refs).save(&path)?;
     Ok(path)
 }

@@ -4,6 +4,7 @@
 
 use super::{check_pair, PairSource, RawPair};
 use crate::io::{read_image, read_pfm};
+use crate::outputs::read_kitti_png;
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 
@@ -19,6 +20,7 @@ fn load_entry(e: &Entry) -> Result<RawPair> {
     let left = read_image(&e.left)?;
     let right = read_image(&e.right)?;
     let disp = match &e.disp {
+        Some(p) if p.extension().is_some_and(|x| x.eq_ignore_ascii_case("png")) => Some(read_kitti_png(p)?),
         Some(p) => Some(read_pfm(p)?),
         None => None,
     };
@@ -38,14 +40,10 @@ impl FolderSource {
         if !root.is_dir() {
             bail!("data folder {} does not exist", root.display());
         }
+        // Ground truth: disp.pfm (Middlebury, ETH3D: +inf = none) or disp.png (KITTI: d * 256, 0 = none).
         let scene = |dir: &Path, name: String| {
-            let disp = dir.join("disp.pfm");
-            Entry {
-                name,
-                left: dir.join("left.png"),
-                right: dir.join("right.png"),
-                disp: disp.exists().then_some(disp),
-            }
+            let disp = [dir.join("disp.pfm"), dir.join("disp.png")].into_iter().find(|p| p.exists());
+            Entry { name, left: dir.join("left.png"), right: dir.join("right.png"), disp }
         };
         if root.join("left.png").exists() {
             let name = root.file_name().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "scene".into());
