@@ -118,7 +118,7 @@ enum Cmd {
         checkpoint: PathBuf,
         #[arg(long)]
         data: PathBuf,
-        /// pittsstereo or folder.
+        /// pittsstereo, folder, or aligned (the translator's fake NIR on pixel-aligned RGB/NIR pairs).
         #[arg(long, default_value = "folder")]
         format: String,
         /// PittsStereo collections to evaluate (default: the four test collections).
@@ -514,6 +514,21 @@ fn run_cli(cli: Cli) -> Result<()> {
         Cmd::Eval { checkpoint, data: root, format, collections, json } => {
             let model = infer::Model::load(&checkpoint, dev()?)?;
             let name = model.checkpoint.display().to_string();
+            if format == "aligned" {
+                // Translation quality on pixel-aligned RGB/NIR pairs (<key>_rgb.*, <key>_nir.*).
+                let rows = xstereo::validate::aligned_report(&model.nets, &model.cfg, model.device, &root, usize::MAX)?;
+                println!("| NIR from VIS of {} | L1 to the real NIR | SSIM |\n|---|---|---|", root.display());
+                for (m, l1, ssim) in &rows {
+                    println!("| {m} | {l1:.4} | {ssim:.4} |");
+                }
+                if let Some(j) = json {
+                    let v: Vec<_> =
+                        rows.iter().map(|r| serde_json::json!({"method": r.0, "l1": r.1, "ssim": r.2})).collect();
+                    std::fs::write(&j, serde_json::to_string_pretty(&v)?)
+                        .with_context(|| format!("cannot write {}", j.display()))?;
+                }
+                return Ok(());
+            }
             let value = match parse_format(&format)? {
                 DataFormat::Pittsstereo => {
                     let cols = (!collections.is_empty()).then_some(collections.as_slice());
@@ -532,7 +547,7 @@ fn run_cli(cli: Cli) -> Result<()> {
                     println!("{}", eval::dense_markdown(&r));
                     serde_json::to_value(&r)?
                 }
-                f => bail!("eval: format {f:?} is not supported (pittsstereo or folder)"),
+                f => bail!("eval: format {f:?} is not supported (pittsstereo, folder or aligned)"),
             };
             if let Some(j) = json {
                 std::fs::write(&j, serde_json::to_string_pretty(&value)?)

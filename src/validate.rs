@@ -231,6 +231,29 @@ impl Validator {
     }
 }
 
+/// The translation score on aligned RGB/NIR pairs for `eval --format aligned`: (method, L1, SSIM) for
+/// the fake NIR of the networks (where they have a translator), the grey image and the cubic model.
+pub fn aligned_report(
+    nets: &Networks,
+    cfg: &Config,
+    device: Device,
+    root: &Path,
+    max: usize,
+) -> Result<Vec<(String, f64, f64)>> {
+    let pairs = read_aligned(root, max, cfg.data.width as usize, cfg.data.height as usize)?;
+    let mut out = vec![];
+    if nets.stn.is_some() {
+        let (l1, ssim) = score_pairs(&pairs, |v| Ok(infer::fake_nir(nets, cfg, device, v)?.expect("a translator")))?;
+        out.push(("fake NIR G_B(F(VIS))".to_string(), l1, ssim));
+    }
+    let (l1, ssim) = score_pairs(&pairs, |v| Ok(v.to_grey()))?;
+    out.push(("grey (mean of R, G, B)".to_string(), l1, ssim));
+    let cubic = NirModel::default();
+    let (l1, ssim) = score_pairs(&pairs, |v| Ok(cubic.render(v)))?;
+    out.push(("cubic RGB->NIR model (fitted on these pairs)".to_string(), l1, ssim));
+    Ok(out)
+}
+
 fn constant(w: usize, h: usize, v: f32) -> Pfm {
     Pfm::grey(w, h, vec![v; w * h])
 }

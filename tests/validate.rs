@@ -221,3 +221,27 @@ fn a_grey_nir_decoder_outputs_one_channel_replicated_and_trains() {
     let dir = tempfile::tempdir().unwrap();
     tiny_run(dir.path(), cfg);
 }
+
+#[test]
+fn eval_scores_the_translator_on_aligned_pairs_beside_grey_and_the_cubic_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = tiny_run(dir.path(), tiny_with(&[]));
+    let aligned = dir.path().join("aligned");
+    for i in 0..2 {
+        let v = scene_views(4, i, 96, 64);
+        write_png(&aligned.join(format!("{i:04}_rgb.png")), &v.left_vis).unwrap();
+        write_png(&aligned.join(format!("{i:04}_nir.png")), &v.left_nir).unwrap();
+    }
+    let json = dir.path().join("t.json");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_xstereo"))
+        .args(["eval", "--checkpoint", run.to_str().unwrap(), "--data", aligned.to_str().unwrap()])
+        .args(["--format", "aligned", "--json", json.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("fake NIR") && text.contains("grey") && text.contains("cubic"), "{text}");
+    let rows: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(rows.len(), 3);
+    assert!(rows.iter().all(|r| r["l1"].as_f64().is_some_and(|v| (0.0..=1.0).contains(&v))));
+}
