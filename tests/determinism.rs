@@ -143,3 +143,49 @@ fn the_translator_learns_a_fake_nir_closer_to_the_true_nir_than_grey() {
     assert!(after < before, "the GAN steps did not bring the fake NIR closer ({before:.3} -> {after:.3})");
     assert!(after < grey, "the fake NIR ({after:.3}) is not closer to the true NIR than grey ({grey:.3})");
 }
+
+#[test]
+fn the_smn_learns_a_varying_disparity_field_better_than_the_oracle_constant() {
+    let _g = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    // Same-spectrum procedural scenes (several objects in front of a slanted plane), 64x64, Only SMN:
+    // after a fixed budget its EPE on unseen scenes must fall well below that of each scene's mean true
+    // disparity, the best a model that does not match can do.
+    let cfg = tiny_with(&[
+        "model.translator=\"none\"",
+        "model.smn_input=\"ori\"",
+        "loss.aux=false",
+        "loss.supervision=\"cross\"",
+        "model.smn_width=0.125",
+        "train.lr=0.001",
+        "data.procedural_right=\"vis\"",
+        "data.val=\"procedural\"",
+        "data.val_count=8",
+        "data.val_seed=321",
+    ]);
+    let v = xstereo::validate::Validator::open(&cfg).unwrap().unwrap();
+    let oracle = v.references.iter().find(|r| r.0 == "const_oracle_epe").unwrap().1;
+    let epe = |t: &Trainer| {
+        let vals = v.run(&t.nets, &cfg, Device::Cpu).unwrap();
+        vals.iter().find(|r| r.0 == "val_epe").unwrap().1
+    };
+    // 64 training scenes of another seed, rendered once.
+    let scenes: Vec<(Tensor, Tensor)> = (0..64)
+        .map(|i| {
+            let p = xstereo::data::procedural::scene_with(17, i, 64, 64, xstereo::config::Spectrum::Vis);
+            (p.left.to_tensor() * 2.0 - 1.0, p.right.to_tensor() * 2.0 - 1.0)
+        })
+        .collect();
+    let mut t = Trainer::new(&cfg, Device::Cpu, 11);
+    let before = epe(&t);
+    for i in 0..300 {
+        let pick: Vec<&(Tensor, Tensor)> = (0..4).map(|k| &scenes[(i * 4 + k) % 64]).collect();
+        let a = Tensor::cat(&pick.iter().map(|p| p.0.shallow_clone()).collect::<Vec<_>>(), 0);
+        let b = Tensor::cat(&pick.iter().map(|p| p.1.shallow_clone()).collect::<Vec<_>>(), 0);
+        t.train_step(&a, &b, false).unwrap();
+    }
+    let after = epe(&t);
+    eprintln!("validation EPE: untrained {before:.3}, after 300 steps {after:.3}, oracle constant {oracle:.3}");
+    // Measured: 2.12 -> 1.53 px against the oracle's 1.84 px.
+    assert!(after < oracle, "EPE {after:.3} px is not below the oracle constant's {oracle:.3} px: not matching");
+    assert!(after < 0.8 * before, "EPE {before:.3} -> {after:.3} px: not well below the untrained network's");
+}
