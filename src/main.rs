@@ -239,7 +239,7 @@ struct OutputArgs {
     /// PFM (and a picture beside it, .png).
     #[arg(long)]
     confidence: Option<PathBuf>,
-    /// Write +inf into the disparity (and depth) where the confidence is below this.
+    /// Write NaN into the disparity (and +inf into the depth) where the confidence is below this.
     #[arg(long)]
     mask_below: Option<f32>,
     /// KITTI's 16-bit PNG disparity (value = d * 256, 0 = invalid).

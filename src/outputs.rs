@@ -2,7 +2,8 @@
 //! units (`f B / (d + doffs)`, Middlebury's `calib.txt` accepted), a per-pixel confidence from the
 //! left-right consistency of the SMN's two disparities (the paper's L_lr), KITTI's 16-bit PNG
 //! disparity (value = d * 256, 0 = invalid) both ways, and a coloured binary PLY point cloud.
-//! Invalid depth and masked disparity are +inf, the convention of our PFM ground truth.
+//! Invalid depth is +inf, the convention of our PFM ground truth and Middlebury's; a disparity masked
+//! by its confidence is NaN.
 
 use crate::io::{Image, Pfm};
 use anyhow::{bail, Context, Result};
@@ -105,9 +106,9 @@ pub fn lr_confidence(d_l: &Pfm, d_r: &Pfm, tau: f64) -> Pfm {
     Pfm::grey(w, h, out)
 }
 
-/// `disp` with +inf where `conf` < `threshold`.
+/// `disp` with NaN where `conf` < `threshold` (the depth made from it is then +inf there).
 pub fn mask_below(disp: &Pfm, conf: &Pfm, threshold: f32) -> Pfm {
-    let data = disp.data.iter().zip(&conf.data).map(|(&d, &c)| if c < threshold { f32::INFINITY } else { d }).collect();
+    let data = disp.data.iter().zip(&conf.data).map(|(&d, &c)| if c < threshold { f32::NAN } else { d }).collect();
     Pfm::grey(disp.w, disp.h, data)
 }
 

@@ -70,7 +70,7 @@ fn confidence_is_one_where_left_and_right_agree_and_low_where_they_do_not() {
     assert!(c.data[w + 9] < 0.05, "{}", c.data[w + 9]);
     assert!((c.data[w + 13] - 1.0).abs() < 1e-6);
     let masked = mask_below(&d_l, &c, 0.5);
-    assert!(masked.data[w + 9].is_infinite() && masked.data[w + 13] == 3.0 && masked.data[w].is_infinite());
+    assert!(masked.data[w + 9].is_nan() && masked.data[w + 13] == 3.0 && masked.data[w].is_nan());
 }
 
 #[test]
