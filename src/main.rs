@@ -248,6 +248,10 @@ struct OutputArgs {
     /// A coloured binary PLY point cloud (needs the focal length and baseline).
     #[arg(long)]
     ply: Option<PathBuf>,
+    /// The translator's fake NIR of the left view, G_B(F(left)), as a PNG at the input's size (to match
+    /// it against the real NIR with a same-spectrum matcher).
+    #[arg(long)]
+    fake_nir: Option<PathBuf>,
 }
 
 impl OutputArgs {
@@ -280,6 +284,7 @@ impl OutputArgs {
             confidence: at(&self.confidence),
             kitti: at(&self.kitti),
             ply: at(&self.ply),
+            fake_nir: at(&self.fake_nir),
             ..self.clone()
         }
     }
@@ -369,6 +374,11 @@ fn write_outputs(
     }
     if let Some(p) = &extra.kitti {
         outputs::write_kitti_png(p, &d)?;
+    }
+    if let Some(p) = &extra.fake_nir {
+        let f = infer::fake_nir(&model.nets, &model.cfg, model.device, &l.to_rgb())?
+            .with_context(|| format!("--fake-nir: checkpoint {} has no translator", model.checkpoint.display()))?;
+        io::write_png(p, &f)?;
     }
     if let Some(c) = &calib {
         let z = outputs::depth(&d, c);

@@ -142,7 +142,7 @@ fn smoothing_averages_a_centred_window() {
 }
 
 #[test]
-fn infer_writes_depth_confidence_kitti_and_a_point_cloud() {
+fn infer_writes_depth_confidence_kitti_a_point_cloud_and_the_fake_nir() {
     let dir = tempfile::tempdir().unwrap();
     let run = tiny_run(dir.path(), tiny_with(&[]));
     let pair = xstereo::data::procedural::scene(1, 0, 96, 64);
@@ -156,7 +156,7 @@ fn infer_writes_depth_confidence_kitti_and_a_point_cloud() {
         .args(["--checkpoint", run.to_str().unwrap(), "--focal", "100", "--baseline", "0.5"])
         .args(["--depth", o("z.pfm").to_str().unwrap(), "--depth-png", o("z.png").to_str().unwrap()])
         .args(["--confidence", o("c.pfm").to_str().unwrap(), "--kitti", o("k.png").to_str().unwrap()])
-        .args(["--ply", o("p.ply").to_str().unwrap()])
+        .args(["--ply", o("p.ply").to_str().unwrap(), "--fake-nir", o("f.png").to_str().unwrap()])
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -169,6 +169,8 @@ fn infer_writes_depth_confidence_kitti_and_a_point_cloud() {
     }
     let c = read_pfm(&o("c.pfm")).unwrap();
     assert!(c.data.iter().all(|v| (0.0..=1.0).contains(v)));
+    let fake = xstereo::io::read_image(&o("f.png")).unwrap();
+    assert_eq!((fake.c, fake.w, fake.h), (1, 96, 64), "the fake NIR is one channel at the input's size");
     for f in ["c.png", "k.png", "z.png", "p.ply"] {
         assert!(Path::new(&o(f)).exists(), "{f} missing");
     }
