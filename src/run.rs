@@ -202,7 +202,8 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
                 rec.insert((*k).into(), serde_json::json!(v));
             }
             rec.insert("lr".into(), cfg.train.lr.into());
-            rec.insert("smn_lr".into(), trainer.opt_s.lr.into());
+            // The SMN's learning rate ("smn_lr" is its left-right consistency term).
+            rec.insert("lr_smn".into(), trainer.opt_s.lr.into());
             rec.insert("sec_per_step".into(), serde_json::json!(secs));
             rec.insert("data_wait_s".into(), serde_json::json!(wait));
             rec.insert("steps_s".into(), serde_json::json!(rep.step_s));
@@ -393,7 +394,7 @@ pub fn plot_metrics(run: &Path) -> Result<PathBuf> {
         }
         if let Some(obj) = v.as_object() {
             for (k, val) in obj {
-                if ["step", "epoch", "phase", "kind", "lr", "smn_lr", "steps_s", "data_wait_s", "sec_per_step"]
+                if ["step", "epoch", "phase", "kind", "lr", "lr_smn", "steps_s", "data_wait_s", "sec_per_step"]
                     .contains(&k.as_str())
                 {
                     continue;

@@ -144,6 +144,9 @@ fn validation_during_training_logs_metrics_references_and_keeps_the_best_checkpo
     let vals: Vec<_> = recs.iter().filter(|r| r["kind"] == "val").collect();
     // tiny: 4 iterations, validation at 2 (warm-up end) and 4.
     assert_eq!(vals.iter().map(|r| r["step"].as_u64().unwrap()).collect::<Vec<_>>(), vec![2, 4]);
+    // Loss records keep every term (the SMN's left-right term is smn_lr; its learning rate lr_smn).
+    let last_loss = recs.iter().rev().find(|r| r["kind"].is_null()).unwrap();
+    assert!(last_loss["smn_lr"].as_f64().unwrap() != last_loss["lr_smn"].as_f64().unwrap(), "{last_loss}");
     for k in ["val_epe", "val_rmse", "val_bad1", "val_bad2", "val_bad3", "trans_proc_l1", "trans_proc_ssim"] {
         assert!(vals[1][k].as_f64().is_some_and(|v| v.is_finite()), "{k} missing: {}", vals[1]);
     }
