@@ -5,7 +5,8 @@
 # test on unseen seed 2000 (50 scenes), used only for the table. Rows: the two constants, StereoSGBM
 # on the test pairs, Only SMN and the full method (ablate, same seed and budget), and the same-spectrum
 # control (Only SMN trained and tested with the right view in VIS: what matching can reach when the
-# spectra agree).
+# spectra agree), and StereoSGBM on the full method's fake NIR of the left view against the real NIR
+# (how well a same-spectrum matcher does on the translation).
 # Usage: scripts/protocol.sh [OUT] [extra settings for every row, e.g. --set train.iterations=800]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -34,6 +35,18 @@ if [[ ! -x "$venv/bin/python" ]] || ! "$venv/bin/python" -c 'import cv2' 2>/dev/
   python3 -m venv "$venv"
   "$venv/bin/pip" install --quiet opencv-python-headless numpy
 fi
+# How well a same-spectrum matcher does on the translation: StereoSGBM on the full method's fake NIR of
+# the left view against the real NIR right view (if the translator is good, this approaches SGBM on
+# VIS/VIS; if not, it stays with SGBM on VIS/NIR).
+fake="$out/fake_nir"
+rm -rf "$fake"
+"$bin" infer --folder "$out/test" --out-dir "$fake/raw" --checkpoint "$out/ablate/stnf_smn_aux/best" \
+  --fake-nir fake_nir.png >/dev/null
+for s in "$out"/test/*/; do
+  n=$(basename "$s"); mkdir -p "$fake/pairs/$n"
+  cp "$fake/raw/$n.fake_nir.png" "$fake/pairs/$n/left.png"; cp "$s/right.png" "$s/disp.pfm" "$fake/pairs/$n/"
+done
+"$venv/bin/python" scripts/sgbm.py "$out/fake_nir/pairs" > "$out/sgbm_fake_nir.json"
 "$venv/bin/python" scripts/sgbm.py "$out/test" > "$out/sgbm_nir.json"
 "$venv/bin/python" scripts/sgbm.py "$out/test_vis" > "$out/sgbm_vis.json"
 python3 - "$out" <<'PY'
@@ -49,6 +62,7 @@ def row(name, right, m):
     ok = "yes" if m["epe"] < oracle else "no"
     lines.append(f"| {name} | {right} | {m['epe']:.2f} | {m['bad2']:.1f} | {m['bad3']:.1f} | {ok} |")
 row("StereoSGBM", "NIR", json.load(open(f"{out}/sgbm_nir.json"))["mean"])
+row("StereoSGBM on the full method's fake NIR of the left view", "NIR", json.load(open(f"{out}/sgbm_fake_nir.json"))["mean"])
 row("StereoSGBM", "VIS (same spectrum)", json.load(open(f"{out}/sgbm_vis.json"))["mean"])
 row("Only SMN, same-spectrum control", "VIS (same spectrum)", json.load(open(f"{out}/same_spectrum.json"))["mean"])
 open(f"{out}/protocol.md", "w").write("\n".join(lines) + "\n")
