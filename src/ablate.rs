@@ -6,7 +6,7 @@ use crate::config::{Config, DataFormat};
 use crate::data::folder::FolderSource;
 use crate::data::pitts::PittsSource;
 use crate::data::RawPair;
-use crate::eval::{eval_dense, eval_pitts};
+use crate::eval::{eval_dense, eval_pitts, oracle_constant, untrained_constant};
 use crate::infer::Model;
 use crate::io::Pfm;
 use crate::run::{train, TrainOptions};
@@ -124,15 +124,9 @@ pub fn evaluate_dense(data: &Path, predict: impl FnMut(&RawPair) -> Result<Pfm>)
 /// true disparity (an oracle: it reads the ground truth). A row that does not beat the oracle is not
 /// matching.
 pub fn constant_rows(data: &Path, eta: f64) -> Result<Vec<RowResult>> {
-    let untrained = evaluate_dense(data, |p| {
-        Ok(Pfm::grey(p.left.w, p.left.h, vec![(eta * p.left.w as f64) as f32; p.left.w * p.left.h]))
-    })?;
-    let oracle = evaluate_dense(data, |p| {
-        let gt = p.disp.as_ref().expect("evaluated pairs have ground truth");
-        let finite: Vec<f64> = gt.data.iter().filter(|v| v.is_finite()).map(|&v| v as f64).collect();
-        let mean = finite.iter().sum::<f64>() / finite.len().max(1) as f64;
-        Ok(Pfm::grey(gt.w, gt.h, vec![mean as f32; gt.w * gt.h]))
-    })?;
+    let untrained = evaluate_dense(data, |p| Ok(untrained_constant(p.left.w, p.left.h, eta)))?;
+    let oracle =
+        evaluate_dense(data, |p| Ok(oracle_constant(p.disp.as_ref().expect("evaluated pairs have ground truth"))))?;
     Ok(vec![
         RowResult {
             name: "const_untrained".into(),

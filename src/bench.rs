@@ -152,15 +152,8 @@ pub fn bench_losses(device: Device, n: i64, w: i64, h: i64, iters: usize, thread
         (1..=4).map(|s| (Tensor::rand([n, 2, h >> s, w >> s], opts) * 0.05).set_requires_grad(true)).collect();
     let disp = Disparities { scales: scales.iter().map(|t| t.shallow_clone()).collect() };
     let (l, r) = (Tensor::rand([n, 3, h, w], opts), Tensor::rand([n, 3, h, w], opts));
-    let wt = SmnWeights {
-        alpha_ap: 1.0,
-        alpha_ds: 0.2,
-        alpha_lr: 0.1,
-        ssim_alpha: 0.9,
-        window: 5,
-        scales: 4,
-        full_res: false,
-    };
+    // The paper's weights, four scales.
+    let wt = SmnWeights::from(&crate::config::LossConfig::default());
     let mut smn_f = vec![];
     let mut smn_fb = vec![];
     for i in 0..iters + 2 {

@@ -51,6 +51,21 @@ pub fn dense_metrics(pred: &[f32], gt: &[f32]) -> DenseMetrics {
     }
 }
 
+/// The untrained network's prediction for a `w` x `h` pair: eta of the width everywhere (its raw
+/// predictions start at their bias of 1), in pixels.
+pub fn untrained_constant(w: usize, h: usize, eta: f64) -> Pfm {
+    Pfm::grey(w, h, vec![(eta.clamp(0.0, 1.0) * w as f64) as f32; w * h])
+}
+
+/// The oracle constant: the mean of the finite ground truth everywhere. It reads the ground truth, so
+/// it is the best a model that does not match can do in EPE-like terms; a row that does not beat it is
+/// not matching.
+pub fn oracle_constant(gt: &Pfm) -> Pfm {
+    let finite: Vec<f64> = gt.data.iter().filter(|v| v.is_finite()).map(|&v| v as f64).collect();
+    let mean = finite.iter().sum::<f64>() / finite.len().max(1) as f64;
+    Pfm::grey(gt.w, gt.h, vec![mean as f32; gt.w * gt.h])
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct DenseReport {
     pub scenes: Vec<(String, DenseMetrics)>,

@@ -67,9 +67,8 @@ pub fn disparity_lr(nets: &Networks, cfg: &Config, device: Device, left: &Image,
             bail!("{name} image has {} channels (expected 1 or 3)", img.c);
         }
     }
-    let (w, h) = (cfg.data.width as usize, cfg.data.height as usize);
-    let t = |img: &Image| img.to_rgb().resize(w, h).to_tensor().to_device(device) * 2.0 - 1.0;
-    let (a, b) = (t(left), t(right));
+    let (a, b) = (network_input(left, cfg, device), network_input(right, cfg, device));
+    let w = cfg.data.width as usize;
     let disp = nets.predict(cfg.model.smn_input, &a, &b);
     // The SMN predicts a fraction of the width of the tensors it was trained on (the crop, if any).
     let train_w = cfg.input_size().0 as f64;
@@ -83,14 +82,19 @@ pub fn disparity_lr(nets: &Networks, cfg: &Config, device: Device, left: &Image,
     Ok((px(disp.left(0))?, px(disp.right(0))?))
 }
 
+/// An image as the networks see it: 3 channels, resized to `data.width` x `data.height`, in [-1, 1],
+/// [1, 3, H, W] on `device`.
+fn network_input(img: &Image, cfg: &Config, device: Device) -> Tensor {
+    img.to_rgb().resize(cfg.data.width as usize, cfg.data.height as usize).to_tensor().to_device(device) * 2.0 - 1.0
+}
+
 /// The fake NIR G_B(F(I)) of a VIS image, at the image's size, in [0, 1] (one channel), run at the
 /// networks' input size: what the translation score compares against the real NIR.
 pub fn fake_nir(nets: &Networks, cfg: &Config, device: Device, vis: &Image) -> Result<Option<Image>> {
     let Some(stn) = nets.stn.as_ref() else {
         return Ok(None);
     };
-    let (w, h) = (cfg.data.width as usize, cfg.data.height as usize);
-    let a = vis.to_rgb().resize(w, h).to_tensor().to_device(device) * 2.0 - 1.0;
+    let a = network_input(vis, cfg, device);
     let fb = tch::no_grad(|| ((stn.to_b(&a) + 1.0) * 0.5).mean_dim(1, false, tch::Kind::Float));
     let img = Image::from_tensor(&fb)?;
     Ok(Some(img.resize(vis.w, vis.h)))

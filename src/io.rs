@@ -216,10 +216,15 @@ fn write_8bit(path: &Path, w: usize, h: usize, data: &[u8], color: image::Extend
 
 /// Writes a 16-bit grey PNG (for NIR renderings that keep precision).
 pub fn write_png16_grey(path: &Path, img: &Image) -> Result<()> {
-    ensure_parent(path)?;
     let data: Vec<u16> = img.data[..img.w * img.h].iter().map(|v| (v.clamp(0.0, 1.0) * 65535.0 + 0.5) as u16).collect();
+    write_png16(path, img.w, img.h, data)
+}
+
+/// Writes raw 16-bit grey values as a PNG, under a temporary name renamed into place.
+pub fn write_png16(path: &Path, w: usize, h: usize, data: Vec<u16>) -> Result<()> {
+    ensure_parent(path)?;
     let buf: image::ImageBuffer<image::Luma<u16>, Vec<u16>> =
-        image::ImageBuffer::from_raw(img.w as u32, img.h as u32, data).context("image buffer")?;
+        image::ImageBuffer::from_raw(w as u32, h as u32, data).context("image buffer")?;
     let tmp = tmp_name(path);
     buf.save_with_format(&tmp, image::ImageFormat::Png)
         .with_context(|| format!("cannot write PNG {}", path.display()))?;
@@ -227,7 +232,8 @@ pub fn write_png16_grey(path: &Path, img: &Image) -> Result<()> {
     Ok(())
 }
 
-fn ensure_parent(path: &Path) -> Result<()> {
+/// Creates the folder a file is about to be written into.
+pub fn ensure_parent(path: &Path) -> Result<()> {
     if let Some(p) = path.parent() {
         if !p.as_os_str().is_empty() {
             std::fs::create_dir_all(p).with_context(|| format!("cannot create folder {}", p.display()))?;

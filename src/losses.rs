@@ -87,6 +87,20 @@ pub struct SmnWeights {
     pub full_res: bool,
 }
 
+impl From<&crate::config::LossConfig> for SmnWeights {
+    fn from(l: &crate::config::LossConfig) -> Self {
+        SmnWeights {
+            alpha_ap: l.alpha_ap,
+            alpha_ds: l.alpha_ds,
+            alpha_lr: l.alpha_lr,
+            ssim_alpha: l.ssim_alpha,
+            window: l.ssim_window,
+            scales: l.scales,
+            full_res: l.full_res,
+        }
+    }
+}
+
 /// The SMN loss and its three terms (each summed over left, right and scales, before weighting).
 pub struct SmnLoss {
     pub total: Tensor,

@@ -386,7 +386,7 @@ fn write_outputs(
             io::write_pfm(p, &z)?;
         }
         if let Some(p) = &extra.depth_png {
-            outputs::write_u16_png(p, z.w, z.h, outputs::depth_png_values(&z))?;
+            io::write_png16(p, z.w, z.h, outputs::depth_png_values(&z))?;
         }
         if let Some(p) = &extra.ply {
             outputs::write_ply(p, &z, &l, c)?;

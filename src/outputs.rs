@@ -5,7 +5,7 @@
 //! Invalid depth is +inf, the convention of our PFM ground truth and Middlebury's; a disparity masked
 //! by its confidence is NaN.
 
-use crate::io::{Image, Pfm};
+use crate::io::{ensure_parent, write_png16, Image, Pfm};
 use anyhow::{bail, Context, Result};
 use std::io::Write;
 use std::path::Path;
@@ -122,17 +122,7 @@ pub fn kitti_values(disp: &Pfm) -> Vec<u16> {
 
 /// Writes `disp` as a KITTI 16-bit disparity PNG.
 pub fn write_kitti_png(path: &Path, disp: &Pfm) -> Result<()> {
-    write_u16_png(path, disp.w, disp.h, kitti_values(disp))
-}
-
-/// Writes a 16-bit grey PNG of raw values.
-pub fn write_u16_png(path: &Path, w: usize, h: usize, data: Vec<u16>) -> Result<()> {
-    if let Some(p) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(p).with_context(|| format!("cannot create folder {}", p.display()))?;
-    }
-    let buf: image::ImageBuffer<image::Luma<u16>, Vec<u16>> =
-        image::ImageBuffer::from_raw(w as u32, h as u32, data).context("image buffer")?;
-    buf.save_with_format(path, image::ImageFormat::Png).with_context(|| format!("cannot write PNG {}", path.display()))
+    write_png16(path, disp.w, disp.h, kitti_values(disp))
 }
 
 /// Reads a KITTI disparity PNG (16-bit grey, d = value / 256, 0 = no ground truth -> +inf).
@@ -197,9 +187,7 @@ pub fn write_ply(path: &Path, depth: &Pfm, colour: &Image, c: &Calib) -> Result<
     let header = format!(
         "ply\nformat binary_little_endian 1.0\ncomment xstereo point cloud\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
     );
-    if let Some(p) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(p).with_context(|| format!("cannot create folder {}", p.display()))?;
-    }
+    ensure_parent(path)?;
     let mut f = std::fs::File::create(path).with_context(|| format!("cannot write {}", path.display()))?;
     f.write_all(header.as_bytes())?;
     f.write_all(&body)?;

@@ -144,13 +144,7 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
         .open(run.join(METRICS_FILE))
         .with_context(|| format!("cannot open {}", run.join(METRICS_FILE).display()))?;
     if let (Some(v), true) = (&validator, trainer.step == 0) {
-        let mut rec = serde_json::Map::new();
-        rec.insert("step".into(), 0.into());
-        rec.insert("kind".into(), "reference".into());
-        for (k, x) in &v.references {
-            rec.insert(k.clone(), serde_json::json!(x));
-        }
-        writeln!(metrics, "{}", serde_json::Value::Object(rec))?;
+        writeln!(metrics, "{}", tagged_record(0, "reference", &v.references))?;
         tracing::info!("validation references: {}", short_values(&v.references));
     }
     let mut val_msg = String::new();
@@ -226,13 +220,7 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
         let val_due = (cfg.train.val_every > 0 && done.is_multiple_of(cfg.train.val_every)) || done == total;
         if let (Some(v), true) = (&validator, val_due) {
             let values = v.run(&trainer.nets, &cfg, opts.device).context("validation")?;
-            let mut rec = serde_json::Map::new();
-            rec.insert("step".into(), done.into());
-            rec.insert("kind".into(), "val".into());
-            for (k, x) in &values {
-                rec.insert(k.clone(), serde_json::json!(x));
-            }
-            writeln!(metrics, "{}", serde_json::Value::Object(rec))?;
+            writeln!(metrics, "{}", tagged_record(done, "val", &values))?;
             metrics.flush()?;
             val_msg = format!(" | val {}", short_values(&values));
             bar.set_message(format!("{}{val_msg}", msg.join(" ")));
@@ -269,6 +257,17 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
     let ckpt = last_ckpt.unwrap();
     tracing::info!("checkpoint {}", ckpt.display());
     Ok(ckpt)
+}
+
+/// A `metrics.jsonl` record of `kind` ("reference", "val") at `step` with flat values.
+fn tagged_record(step: u64, kind: &str, values: &[(String, f64)]) -> serde_json::Value {
+    let mut rec = serde_json::Map::new();
+    rec.insert("step".into(), step.into());
+    rec.insert("kind".into(), kind.into());
+    for (k, x) in values {
+        rec.insert(k.clone(), serde_json::json!(x));
+    }
+    serde_json::Value::Object(rec)
 }
 
 /// The headline values for the progress line and the log.

@@ -133,19 +133,6 @@ impl Trainer {
         }
     }
 
-    fn smn_weights(&self) -> SmnWeights {
-        let l = &self.cfg.loss;
-        SmnWeights {
-            alpha_ap: l.alpha_ap,
-            alpha_ds: l.alpha_ds,
-            alpha_lr: l.alpha_lr,
-            ssim_alpha: l.ssim_alpha,
-            window: l.ssim_window,
-            scales: l.scales,
-            full_res: l.full_res,
-        }
-    }
-
     fn optimisers(&mut self) -> Vec<&mut Adam> {
         let mut v: Vec<&mut Adam> = vec![];
         if let Some(o) = self.opt_d.as_mut() {
@@ -294,7 +281,7 @@ impl Trainer {
         let x = self.smn_input(a, b, fake_nir_l.as_ref(), fake_vis_r.as_ref());
         let disp = self.nets.smn.forward(&x);
         let (sup_l, sup_r) = self.supervision(a, b, fake_nir_l.as_ref(), fake_vis_r.as_ref());
-        let sl = losses::smn_loss(&disp, &sup_l, &sup_r, &self.smn_weights());
+        let sl = losses::smn_loss(&disp, &sup_l, &sup_r, &SmnWeights::from(&self.cfg.loss));
         let v = descend(&mut self.opt_s, &sl.total, "smn", self.step)?;
         rep.losses.extend([
             ("smn", v),

@@ -20,9 +20,11 @@ use crate::data::nir::NirModel;
 use crate::data::pitts::PittsSource;
 use crate::data::procedural::{scene_views, ProceduralSource};
 use crate::data::PairSource;
-use crate::eval::{dense_metrics, eval_dense, eval_pitts, mean_dense, DenseMetrics};
+use crate::eval::{
+    dense_metrics, eval_dense, eval_pitts, mean_dense, oracle_constant, untrained_constant, DenseMetrics,
+};
 use crate::infer;
-use crate::io::{read_image, Image, Pfm};
+use crate::io::{read_image, Image};
 use crate::losses;
 use crate::models::Networks;
 use anyhow::{bail, Context, Result};
@@ -155,24 +157,20 @@ impl Validator {
     fn reference_scores(&self, cfg: &Config) -> Result<Vec<(String, f64)>> {
         let mut out = vec![];
         if let Some(Matching::Dense(src)) = &self.matching {
-            // The untrained network's output: eta * 1 of the width everywhere (raw predictions start
-            // at their bias of 1), in pixels of each pair; and each pair's mean true disparity.
-            let frac = cfg.model.eta.clamp(0.0, 1.0) as f32;
-            let untrained =
-                eval_dense(src.as_ref(), |p| Ok(constant(p.left.w, p.left.h, frac * p.left.w as f32)), || {})?;
-            out.extend(dense_values("const_untrained", &untrained.mean));
-            let mut oracle = vec![];
+            // One pass over the pairs with ground truth, both constants scored on each.
+            let (mut untrained, mut oracle) = (vec![], vec![]);
             for i in 0..src.len() {
                 let p = src.load(i)?;
                 if let Some(gt) = &p.disp {
-                    let finite: Vec<f64> = gt.data.iter().filter(|v| v.is_finite()).map(|&v| v as f64).collect();
-                    let mean = finite.iter().sum::<f64>() / finite.len().max(1) as f64;
-                    oracle.push(dense_metrics(&constant(gt.w, gt.h, mean as f32).data, &gt.data));
+                    untrained.push(dense_metrics(&untrained_constant(gt.w, gt.h, cfg.model.eta).data, &gt.data));
+                    oracle.push(dense_metrics(&oracle_constant(gt).data, &gt.data));
                 }
             }
-            if !oracle.is_empty() {
-                out.extend(dense_values("const_oracle", &mean_dense(&oracle)));
+            if oracle.is_empty() {
+                bail!("data.val: no validation pair has ground truth");
             }
+            out.extend(dense_values("const_untrained", &mean_dense(&untrained)));
+            out.extend(dense_values("const_oracle", &mean_dense(&oracle)));
         }
         let grey = |v: &Image| Ok(v.to_grey());
         if !self.aligned.is_empty() {
@@ -252,8 +250,4 @@ pub fn aligned_report(
     let (l1, ssim) = score_pairs(&pairs, |v| Ok(cubic.render(v)))?;
     out.push(("cubic RGB->NIR model (fitted on these pairs)".to_string(), l1, ssim));
     Ok(out)
-}
-
-fn constant(w: usize, h: usize, v: f32) -> Pfm {
-    Pfm::grey(w, h, vec![v; w * h])
 }

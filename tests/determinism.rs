@@ -12,6 +12,10 @@ use xstereo::train::Trainer;
 
 static RNG: Mutex<()> = Mutex::new(());
 
+/// The Only-SMN row (no translator, raw inputs, VIS compared with the right view directly).
+const ONLY_SMN: &[&str] =
+    &["model.translator=\"none\"", "model.smn_input=\"ori\"", "loss.aux=false", "loss.supervision=\"cross\""];
+
 /// A same-spectrum pair with a constant disparity `d` px: right(x) = left(x + d).
 fn constant_disparity_pair(n: i64, w: i64, h: i64, d: f64, phase: f64) -> (Tensor, Tensor) {
     let opts = (Kind::Float, Device::Cpu);
@@ -26,14 +30,7 @@ fn constant_disparity_pair(n: i64, w: i64, h: i64, d: f64, phase: f64) -> (Tenso
 fn the_smn_alone_learns_a_known_constant_disparity() {
     let _g = RNG.lock().unwrap_or_else(|e| e.into_inner());
     // Only SMN (no translator), same-spectrum input: a 64x64 textured pair shifted by 4 px.
-    let cfg = tiny_with(&[
-        "model.translator=\"none\"",
-        "model.smn_input=\"ori\"",
-        "loss.aux=false",
-        "loss.supervision=\"cross\"",
-        "model.smn_width=0.125",
-        "train.lr=0.001",
-    ]);
+    let cfg = tiny_with(&[ONLY_SMN, &["model.smn_width=0.125", "train.lr=0.001"]].concat());
     let d_true = 4.0;
     let err = |t: &Trainer| {
         let (a, b) = constant_disparity_pair(1, 64, 64, d_true, 0.9);
@@ -150,18 +147,20 @@ fn the_smn_learns_a_varying_disparity_field_better_than_the_oracle_constant() {
     // Same-spectrum procedural scenes (several objects in front of a slanted plane), 64x64, Only SMN:
     // after a fixed budget its EPE on unseen scenes must fall well below that of each scene's mean true
     // disparity, the best a model that does not match can do.
-    let cfg = tiny_with(&[
-        "model.translator=\"none\"",
-        "model.smn_input=\"ori\"",
-        "loss.aux=false",
-        "loss.supervision=\"cross\"",
-        "model.smn_width=0.125",
-        "train.lr=0.001",
-        "data.procedural_right=\"vis\"",
-        "data.val=\"procedural\"",
-        "data.val_count=8",
-        "data.val_seed=321",
-    ]);
+    let cfg = tiny_with(
+        &[
+            ONLY_SMN,
+            &[
+                "model.smn_width=0.125",
+                "train.lr=0.001",
+                "data.procedural_right=\"vis\"",
+                "data.val=\"procedural\"",
+                "data.val_count=8",
+                "data.val_seed=321",
+            ],
+        ]
+        .concat(),
+    );
     let v = xstereo::validate::Validator::open(&cfg).unwrap().unwrap();
     let oracle = v.references.iter().find(|r| r.0 == "const_oracle_epe").unwrap().1;
     let epe = |t: &Trainer| {

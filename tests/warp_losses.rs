@@ -167,15 +167,8 @@ fn smn_loss_is_lowest_at_the_true_disparity_and_masks_out_of_view() {
         let (a, b) = shifted_pair(w, h, d_px);
         (a, b)
     };
-    let wt = SmnWeights {
-        alpha_ap: 1.0,
-        alpha_ds: 0.2,
-        alpha_lr: 0.1,
-        ssim_alpha: 0.9,
-        window: 5,
-        scales: 1,
-        full_res: false,
-    };
+    // The paper's weights at one scale.
+    let wt = SmnWeights { scales: 1, ..SmnWeights::from(&xstereo::config::LossConfig::default()) };
     let loss_at = |dp: f64| {
         let frac = dp / (w as f64 / 2.0);
         let scales = vec![Tensor::full([1, 2, h / 2, w / 2], frac * (w as f64 / 2.0) / (w as f64 / 2.0), CPU)];
