@@ -21,6 +21,15 @@ pub enum Translator {
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
+pub enum Upsample {
+    /// ConvTranspose 3x3, stride 2 (CycleGAN's, the paper's).
+    Transpose,
+    /// Nearest-neighbour x2, then a 3x3 convolution: no checkerboard (Odena et al. 2016).
+    Resize,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum SmnInput {
     /// left = [I_l, G_B(F(I_l))], right = [G_A(F(I_r)), I_r]: 12 channels in all.
     Concat,
@@ -98,6 +107,8 @@ pub struct ModelConfig {
     /// G_B (and G_AB) output one NIR channel, replicated to 3, as real NIR has R = G = B (the paper's
     /// generators output 3 free channels).
     pub grey_nir: bool,
+    /// The STN decoders' x2 upsampling: `transpose` (the paper's) or `resize`.
+    pub stn_upsample: Upsample,
 }
 
 impl Default for ModelConfig {
@@ -112,6 +123,7 @@ impl Default for ModelConfig {
             eta: 0.008,
             smn_input: SmnInput::Concat,
             grey_nir: false,
+            stn_upsample: Upsample::Transpose,
         }
     }
 }

@@ -50,6 +50,10 @@ impl Model {
     }
 }
 
+/// The smallest image side `infer` accepts: below it a pair carries too little to match (a 1x1 pair would
+/// be resampled to the networks' size and give a map of one value).
+pub const MIN_SIDE: usize = 16;
+
 /// Left disparity of a pair in pixels of the input image, at the input's size, from networks `nets`
 /// trained under `cfg` (the model of a checkpoint, or the trainer's during validation).
 pub fn disparity(nets: &Networks, cfg: &Config, device: Device, left: &Image, right: &Image) -> Result<Pfm> {
@@ -65,6 +69,16 @@ pub fn disparity_lr(nets: &Networks, cfg: &Config, device: Device, left: &Image,
     for (name, img) in [("left", left), ("right", right)] {
         if img.c != 1 && img.c != 3 {
             bail!("{name} image has {} channels (expected 1 or 3)", img.c);
+        }
+        if img.w.min(img.h) < MIN_SIDE {
+            bail!(
+                "{name} image is {}x{}: too small to match (at least {MIN_SIDE} pixels a side; the networks see it \
+                 resampled to {}x{})",
+                img.w,
+                img.h,
+                cfg.data.width,
+                cfg.data.height
+            );
         }
     }
     let (a, b) = (network_input(left, cfg, device), network_input(right, cfg, device));

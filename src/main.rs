@@ -398,7 +398,10 @@ fn write_outputs(
 fn main() {
     device::tune_cpu_allocator();
     let cli = Cli::parse();
+    // infer prints only its result unless -v (its library calls log at info for the trainer's sake).
+    let quiet = matches!(cli.cmd, Cmd::Infer { .. });
     let level = match cli.global.verbose {
+        0 if quiet => "warn",
         0 => "info",
         1 => "debug",
         _ => "trace",

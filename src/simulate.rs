@@ -53,13 +53,15 @@ pub fn procedural(
         let p = procedural::scene_with(seed, i as u64, w, h, right);
         let dir = out.join(&p.name);
         write_png(&dir.join("left.png"), &p.left)?;
+        // The left view's true NIR: what a perfect translator would give (the translation's ceiling).
+        write_png(&dir.join("left_nir.png"), &procedural::scene_views(seed, i as u64, w, h).left_nir)?;
         write_png(&dir.join("right.png"), &p.right)?;
         write_pfm(&dir.join("disp.pfm"), p.disp.as_ref().unwrap())?;
         let meta = serde_json::json!({
             "source": "xstereo simulate procedural",
             "seed": seed, "index": i, "width": w, "height": h,
             "ground_truth": "dense, exact (left view, pixels, d = x_left - x_right)",
-            "left": "VIS", "right": match right { Spectrum::Nir => "NIR (1 channel)", Spectrum::Vis => "VIS (same-spectrum control)" },
+            "left": "VIS", "left_nir": "the left view in NIR (not an input)", "right": match right { Spectrum::Nir => "NIR (1 channel)", Spectrum::Vis => "VIS (same-spectrum control)" },
         });
         std::fs::write(dir.join("meta.json"), serde_json::to_string_pretty(&meta)?)?;
         progress(&p.name);

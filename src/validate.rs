@@ -11,6 +11,11 @@
 //!   `data.translation_root`, and for procedural validation the scenes' own NIR rendering of the left
 //!   view. The grey image and (for the real pairs) the fitted cubic RGB->NIR model are scored alike,
 //!   once, as the references a translator must beat.
+//! - Supervision: whether the SMN's NIR appearance term, fed with the current fake NIR of the left
+//!   view, prefers the true disparity to the oracle constant: `sup_nir_ratio` = appearance at the true
+//!   disparity / appearance at each scene's mean disparity (procedural validation; under 1: the loss
+//!   points to the truth; at 1: matching cannot be learned from it). Beside it, once, the same ratio
+//!   for the true NIR of the left view (a perfect translator) and for the grey image.
 //!
 //! Every value is a flat `(name, number)` so that it goes into `metrics.jsonl` and the curves as is.
 
@@ -43,12 +48,21 @@ pub enum Matching {
     Pitts(PittsSource),
 }
 
+/// A procedural validation scene as the SMN's NIR supervision sees it: left VIS, its exact NIR
+/// rendering, the right NIR view and the left view's true disparity (pixels).
+pub struct ProceduralScene {
+    pub vis: Image,
+    pub nir: Image,
+    pub right_nir: Image,
+    pub disp: crate::io::Pfm,
+}
+
 pub struct Validator {
     pub matching: Option<Matching>,
     /// Real aligned RGB/NIR pairs (`data.translation_root`).
     pub aligned: Vec<AlignedPair>,
-    /// Procedural validation scenes: left VIS and its exact NIR rendering.
-    pub procedural: Vec<AlignedPair>,
+    /// Procedural validation scenes (up to `data.translation_count`).
+    pub procedural: Vec<ProceduralScene>,
     /// Reference scores computed once (constants, grey, cubic model).
     pub references: Vec<(String, f64)>,
 }
@@ -116,6 +130,32 @@ fn score_pairs(pairs: &[AlignedPair], mut f: impl FnMut(&Image) -> Result<Image>
     Ok((l1 / n, ssim / n))
 }
 
+/// `score_pairs` for procedural scenes: the left view's translation against its exact NIR.
+fn score_scenes(scenes: &[ProceduralScene], f: impl Fn(&Image) -> Result<Image>) -> Result<(f64, f64)> {
+    let (mut l1, mut ssim) = (0.0, 0.0);
+    for s in scenes {
+        let (a, b) = image_scores(&f(&s.vis)?, &s.nir);
+        l1 += a;
+        ssim += b;
+    }
+    let n = scenes.len().max(1) as f64;
+    Ok((l1 / n, ssim / n))
+}
+
+/// The SMN's appearance term (SSIM + L1, the loss's own weights) of the left image `left` against the
+/// right view rebuilt at the true disparity `gt`, divided by the same at the scene's mean disparity.
+/// Under 1: this supervision prefers the truth to the best constant.
+pub fn supervision_ratio(left: &Image, right: &Image, gt: &crate::io::Pfm, wt: &losses::SmnWeights) -> f64 {
+    let (l, r) = (left.to_grey().to_tensor(), right.to_grey().to_tensor());
+    let d = tch::Tensor::from_slice(&gt.data).view([1, 1, gt.h as i64, gt.w as i64]);
+    let ap = |d: &tch::Tensor| {
+        let (rec, mask) = crate::warp::rebuild_left(&r, d);
+        losses::appearance(&l, &rec, &mask, wt.ssim_alpha, wt.window).double_value(&[])
+    };
+    let mean = gt.data.iter().map(|&v| v as f64).sum::<f64>() / gt.data.len().max(1) as f64;
+    ap(&d) / ap(&d.full_like(mean)).max(1e-12)
+}
+
 impl Validator {
     /// The validator the config asks for (None when `data.val` is none and no translation root is set).
     pub fn open(cfg: &Config) -> Result<Option<Validator>> {
@@ -139,7 +179,7 @@ impl Validator {
             (0..d.val_count.min(d.translation_count) as u64)
                 .map(|i| {
                     let v = scene_views(d.val_seed, i, w, h);
-                    AlignedPair { vis: v.left_vis, nir: v.left_nir }
+                    ProceduralScene { vis: v.left_vis, nir: v.left_nir, right_nir: v.right_nir, disp: v.disp }
                 })
                 .collect()
         } else {
@@ -181,8 +221,15 @@ impl Validator {
             out.extend([("trans_real_l1_cubic".into(), l1), ("trans_real_ssim_cubic".into(), ssim)]);
         }
         if !self.procedural.is_empty() {
-            let (l1, ssim) = score_pairs(&self.procedural, grey)?;
+            let (l1, ssim) = score_scenes(&self.procedural, grey)?;
             out.extend([("trans_proc_l1_grey".into(), l1), ("trans_proc_ssim_grey".into(), ssim)]);
+            let wt = losses::SmnWeights::from(&cfg.loss);
+            let ratio = |f: &dyn Fn(&ProceduralScene) -> Image| {
+                let r: f64 = self.procedural.iter().map(|s| supervision_ratio(&f(s), &s.right_nir, &s.disp, &wt)).sum();
+                r / self.procedural.len() as f64
+            };
+            out.push(("sup_nir_ratio_true".into(), ratio(&|s| s.nir.clone())));
+            out.push(("sup_nir_ratio_grey".into(), ratio(&|s| s.vis.to_grey())));
         }
         Ok(out)
     }
@@ -216,8 +263,21 @@ impl Validator {
                 out.extend([("trans_real_l1".into(), l1), ("trans_real_ssim".into(), ssim)]);
             }
             if !self.procedural.is_empty() {
-                let (l1, ssim) = score_pairs(&self.procedural, fake)?;
-                out.extend([("trans_proc_l1".into(), l1), ("trans_proc_ssim".into(), ssim)]);
+                let fakes = self.procedural.iter().map(|s| fake(&s.vis)).collect::<Result<Vec<_>>>()?;
+                let (mut l1, mut ssim, mut ratio) = (0.0, 0.0, 0.0);
+                let wt = losses::SmnWeights::from(&cfg.loss);
+                for (s, f) in self.procedural.iter().zip(&fakes) {
+                    let (a, b) = image_scores(f, &s.nir);
+                    l1 += a;
+                    ssim += b;
+                    ratio += supervision_ratio(f, &s.right_nir, &s.disp, &wt);
+                }
+                let n = fakes.len() as f64;
+                out.extend([
+                    ("trans_proc_l1".into(), l1 / n),
+                    ("trans_proc_ssim".into(), ssim / n),
+                    ("sup_nir_ratio".into(), ratio / n),
+                ]);
             }
         }
         Ok(out)

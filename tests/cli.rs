@@ -42,9 +42,10 @@ fn config_errors_name_the_key_without_a_panic() {
     let o = xstereo(&["summary", "--config", "/nonexistent.toml"]);
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && e.contains("/nonexistent.toml"), "{e}");
-    let o = xstereo(&["--device", "tpu", "summary"]);
-    // summary builds on the CPU; a bad device is reported by commands that use one.
-    let _ = o;
+    // summary builds on the CPU whatever the device; commands that use one report a bad one.
+    let o =
+        xstereo(&["--device", "tpu", "summary", "--config", concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny.toml")]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let o = xstereo(&[
         "train",
         "--config",

@@ -242,6 +242,34 @@ fn procedural_ground_truth_passes_the_warp_check() {
     }
 }
 
+/// Pearson correlation of the band-passed (3x3 box minus 9x9 box) images: how much texture they share.
+fn band_pass_correlation(a: &Image, b: &Image) -> f64 {
+    let bp = |i: &Image| {
+        let t = i.to_tensor();
+        t.avg_pool2d([3, 3], [1, 1], [1, 1], false, false, None::<i64>)
+            - t.avg_pool2d([9, 9], [1, 1], [4, 4], false, false, None::<i64>)
+    };
+    let (x, y) = (bp(a), bp(b));
+    let (x, y) = (&x - x.mean(Kind::Float), &y - y.mean(Kind::Float));
+    ((&x * &y).mean(Kind::Float) / ((&x * &x).mean(Kind::Float) * (&y * &y).mean(Kind::Float)).sqrt()).double_value(&[])
+}
+
+#[test]
+fn procedural_spectra_share_shading_but_not_albedo() {
+    // Shading (geometry) is the same at every wavelength, so the NIR texture follows the VIS texture
+    // in part, as in the real aligned pairs (band-pass correlation of grey VIS and NIR, median 0.40
+    // there); when vegetation's NIR texture was independent of VIS, this median was 0.00.
+    let mut r: Vec<f64> = (0..15)
+        .map(|i| {
+            let v = scene_views(5, i, 128, 128);
+            band_pass_correlation(&v.left_vis.to_grey(), &v.left_nir)
+        })
+        .collect();
+    r.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    assert!(r[7] > 0.1, "median band-pass correlation of VIS and NIR {} (all: {r:?})", r[7]);
+    assert!(r[7] < 0.6, "NIR texture should not be a copy of VIS ({})", r[7]);
+}
+
 #[test]
 fn loader_order_is_reproducible_from_a_seed_and_resumes_mid_stream() {
     let a: Vec<Vec<usize>> = (0..6).map(|b| batch_indices(10, 3, 42, b)).collect();

@@ -179,6 +179,9 @@ fn infer_from_a_tiny_checkpoint_writes_a_pfm_of_the_input_size() {
     let back = read_pfm(&out).unwrap();
     assert_eq!((back.w, back.h), (150, 70));
     assert!(String::from_utf8_lossy(&o.stdout).contains("disparity written to"));
+    // Quiet apart from its result: no trainer log lines at the default verbosity.
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!e.contains("INFO"), "infer logged at the default verbosity: {e}");
     let png = xstereo::io::read_image(&dir.path().join("d.png")).unwrap();
     assert_eq!(png.w, 150);
     assert!(png.h > 70, "the picture carries a colour bar and its range below the map");
@@ -203,6 +206,11 @@ fn infer_fails_clearly_on_bad_inputs_and_incomplete_checkpoints() {
     let (ls, rs, rn) = (l.to_str().unwrap(), r.to_str().unwrap(), run.to_str().unwrap());
     let e = infer(&[ls, rs, "-o", "/tmp/x.pfm", "--checkpoint", rn]);
     assert!(e.contains("size mismatch") && e.contains("r.png") && e.contains("50x40"), "{e}");
+    let tiny = dir.path().join("tiny.png");
+    write_png(&tiny, &Image::new(3, 1, 1)).unwrap();
+    let ts = tiny.to_str().unwrap();
+    let e = infer(&[ts, ts, "-o", "/tmp/x.pfm", "--checkpoint", rn]);
+    assert!(e.contains("tiny.png") && e.contains("1x1") && e.contains("too small"), "{e}");
     let e = infer(&[ls, "/nonexistent/right.png", "-o", "/tmp/x.pfm", "--checkpoint", rn]);
     assert!(e.contains("/nonexistent/right.png") && e.contains("does not exist"), "{e}");
     let e = infer(&[ls, ls, "-o", "/tmp/x.pfm", "--checkpoint", "/nonexistent/run"]);

@@ -14,8 +14,17 @@ fn conv(cin: i64, cout: i64, k: i64) -> i64 {
 
 #[test]
 fn shapes_of_every_network_at_tiny_sizes() {
-    for (translator, input) in [("fcyclegan", "concat"), ("cyclegan", "concat"), ("fcyclegan", "ori")] {
-        let cfg = tiny_with(&[&format!("model.translator=\"{translator}\""), &format!("model.smn_input=\"{input}\"")]);
+    for (translator, input, up) in [
+        ("fcyclegan", "concat", "transpose"),
+        ("cyclegan", "concat", "transpose"),
+        ("fcyclegan", "ori", "transpose"),
+        ("fcyclegan", "concat", "resize"),
+    ] {
+        let cfg = tiny_with(&[
+            &format!("model.translator=\"{translator}\""),
+            &format!("model.smn_input=\"{input}\""),
+            &format!("model.stn_upsample=\"{up}\""),
+        ]);
         let nets = Networks::new(&cfg, Device::Cpu);
         let x = Tensor::rand([2, 3, 64, 128], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
         let stn = nets.stn.as_ref().unwrap();

@@ -13,7 +13,7 @@ use xstereo::io::{resample_weights, write_png, Image};
 use xstereo::models::Networks;
 use xstereo::run::{train, TrainOptions, BEST_DIR, BEST_FILE, METRICS_FILE};
 use xstereo::train::aux_ramp;
-use xstereo::validate::{image_scores, read_aligned, Validator};
+use xstereo::validate::{image_scores, read_aligned, supervision_ratio, Validator};
 
 fn records(run: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(run.join(METRICS_FILE)).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect()
@@ -103,6 +103,23 @@ fn translation_scores_are_zero_and_one_for_the_same_image_and_worse_for_another(
 }
 
 #[test]
+fn the_supervision_ratio_prefers_the_truth_only_for_an_image_that_matches() {
+    // The true NIR of the left view against the right NIR: the appearance term at the true disparity
+    // is far below the term at the mean disparity. A texture unrelated to the right view (another
+    // scene's NIR) gives no preference: the ratio stays near 1.
+    let wt = xstereo::losses::SmnWeights::from(&xstereo::config::LossConfig::default());
+    let (mut good, mut unrelated) = (0.0, 0.0);
+    for i in 0..4 {
+        let v = scene_views(9, i, 96, 96);
+        good += supervision_ratio(&v.left_nir, &v.right_nir, &v.disp, &wt) / 4.0;
+        let other = scene_views(9, i + 10, 96, 96);
+        unrelated += supervision_ratio(&other.left_nir, &v.right_nir, &v.disp, &wt) / 4.0;
+    }
+    assert!(good < 0.7, "true NIR: ratio {good}");
+    assert!((unrelated - 1.0).abs() < 0.1, "an unrelated image: ratio {unrelated}");
+}
+
+#[test]
 fn aligned_pairs_are_read_by_key_and_a_size_mismatch_is_named() {
     let dir = tempfile::tempdir().unwrap();
     let v = scene_views(2, 0, 80, 60);
@@ -138,7 +155,14 @@ fn validation_during_training_logs_metrics_references_and_keeps_the_best_checkpo
     let recs = records(&run);
     let refs: Vec<_> = recs.iter().filter(|r| r["kind"] == "reference").collect();
     assert_eq!(refs.len(), 1);
-    for k in ["const_untrained_epe", "const_oracle_epe", "const_oracle_bad3", "trans_proc_l1_grey"] {
+    for k in [
+        "const_untrained_epe",
+        "const_oracle_epe",
+        "const_oracle_bad3",
+        "trans_proc_l1_grey",
+        "sup_nir_ratio_true",
+        "sup_nir_ratio_grey",
+    ] {
         assert!(refs[0][k].as_f64().is_some_and(|v| v.is_finite()), "reference {k} missing: {}", refs[0]);
     }
     let vals: Vec<_> = recs.iter().filter(|r| r["kind"] == "val").collect();
@@ -147,7 +171,9 @@ fn validation_during_training_logs_metrics_references_and_keeps_the_best_checkpo
     // Loss records keep every term (the SMN's left-right term is smn_lr; its learning rate lr_smn).
     let last_loss = recs.iter().rev().find(|r| r["kind"].is_null()).unwrap();
     assert!(last_loss["smn_lr"].as_f64().unwrap() != last_loss["lr_smn"].as_f64().unwrap(), "{last_loss}");
-    for k in ["val_epe", "val_rmse", "val_bad1", "val_bad2", "val_bad3", "trans_proc_l1", "trans_proc_ssim"] {
+    for k in
+        ["val_epe", "val_rmse", "val_bad1", "val_bad2", "val_bad3", "trans_proc_l1", "trans_proc_ssim", "sup_nir_ratio"]
+    {
         assert!(vals[1][k].as_f64().is_some_and(|v| v.is_finite()), "{k} missing: {}", vals[1]);
     }
     // The best checkpoint is a full checkpoint with its score, and loads for inference.

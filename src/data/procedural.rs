@@ -126,19 +126,28 @@ impl Surface {
     }
 
     /// (VIS rgb, NIR) of the surface point at left-image coordinates (x, y).
+    ///
+    /// Appearance is shading times albedo. The shading `s` (folds, leaves, relief: geometry) is the same
+    /// at every wavelength; the albedo is the material's own in each spectrum: the paint's NIR albedo
+    /// follows the real-fitted model, vegetation and dark cloth are bright in NIR with an
+    /// NIR-only variation `t2`, a print's pattern is ink that NIR does not see. With this split the
+    /// band-passed texture of the scenes is about as predictable from VIS as in the 52 real aligned
+    /// pairs (README, "The procedural scenes").
     fn shade(&self, x: f64, y: f64, nir: &NirModel) -> ([f64; 3], f64) {
         let t = fbm(x, y, self.cell, self.tex_seed);
         let t2 = fbm(x, y, self.cell * 0.7, self.tex_seed ^ 0xABCD);
         let stripe =
             self.stripes.map(|p| if ((x + y * 0.3) / p).floor() as i64 % 2 == 0 { 1.0 } else { 0.55 }).unwrap_or(1.0);
-        let k = (0.45 + 0.55 * t) * stripe;
-        let vis = self.colour.map(|c| (c * k).clamp(0.0, 1.0));
+        let s = 0.45 + 0.55 * t;
+        let vis = self.colour.map(|c| (c * s * stripe).clamp(0.0, 1.0));
         let n = match self.material {
+            // The model was fitted on real pixels, shading included: it takes the shaded colour.
             Material::Paint => nir.apply(vis[0], vis[1], vis[2]),
-            Material::Vegetation => 0.55 + 0.4 * t2,
-            Material::DarkCloth => 0.5 + 0.35 * t2 * stripe,
+            Material::Vegetation => (0.75 + 0.25 * t2) * s,
+            Material::DarkCloth => (0.65 + 0.25 * t2) * s * stripe,
             Material::Light => 1.0,
-            Material::Print => 0.45 + 0.3 * t2,
+            // The VIS pattern (`t`, stripes) is the ink; NIR sees the plain substrate.
+            Material::Print => 0.55 + 0.1 * t2,
         };
         (vis, n.clamp(0.0, 1.0))
     }

@@ -7,7 +7,7 @@
 //! blocks, no shared encoder) behind the same interface.
 
 use super::layers::{ch, gauss_conv, gauss_upconv, instance_norm, NarrowConv, ResBlock};
-use crate::config::{ModelConfig, Translator};
+use crate::config::{ModelConfig, Translator, Upsample};
 use tch::nn::{self, Module};
 use tch::Tensor;
 
@@ -44,23 +44,52 @@ impl Module for Encoder {
     }
 }
 
+/// A decoder's x2 upsampling layer (`model.stn_upsample`).
+#[derive(Debug)]
+enum Up {
+    Transpose(nn::ConvTranspose2D),
+    /// Nearest x2, then conv 3x3 (padding 1).
+    Resize(nn::Conv2D),
+}
+
+impl Up {
+    fn new(p: nn::Path, cin: i64, cout: i64, how: Upsample) -> Up {
+        match how {
+            Upsample::Transpose => Up::Transpose(gauss_upconv(p, cin, cout)),
+            Upsample::Resize => Up::Resize(gauss_conv(p, cin, cout, 3, 1, 1)),
+        }
+    }
+}
+
+impl Module for Up {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        match self {
+            Up::Transpose(c) => c.forward(x),
+            Up::Resize(c) => {
+                let s = x.size();
+                c.forward(&x.upsample_nearest2d([s[2] * 2, s[3] * 2], None, None))
+            }
+        }
+    }
+}
+
 /// Residual blocks, u128, u64, c7s1-3, tanh: the decoder half of a CycleGAN generator. With one output
 /// channel (`model.grey_nir`, NIR decoders only) the image is that channel replicated to 3.
 #[derive(Debug)]
 pub struct Decoder {
     res: Vec<ResBlock>,
-    u1: nn::ConvTranspose2D,
-    u2: nn::ConvTranspose2D,
+    u1: Up,
+    u2: Up,
     out: NarrowConv,
 }
 
 impl Decoder {
-    pub fn new(p: nn::Path, width: f64, blocks: usize, out_ch: i64) -> Self {
+    pub fn new(p: nn::Path, width: f64, blocks: usize, out_ch: i64, up: Upsample) -> Self {
         let (c64, c128, c256) = (ch(64, width), ch(128, width), ch(256, width));
         Decoder {
             res: (0..blocks).map(|i| ResBlock::new(&p / format!("res{i}"), c256)).collect(),
-            u1: gauss_upconv(&p / "u128", c256, c128),
-            u2: gauss_upconv(&p / "u64", c128, c64),
+            u1: Up::new(&p / "u128", c256, c128, up),
+            u2: Up::new(&p / "u64", c128, c64, up),
             out: NarrowConv::new(&p / "c7s1", c64, out_ch, 7, 0),
         }
     }
@@ -112,20 +141,21 @@ impl SpectralTranslator {
     pub fn new(p: &nn::Path, translator: Translator, m: &ModelConfig) -> Self {
         let w = m.stn_width;
         let nir_ch = if m.grey_nir { 1 } else { 3 };
+        let up = m.stn_upsample;
         let kind = match translator {
             Translator::Fcyclegan => Kind::FCycle {
                 f: Encoder::new(p / "f", w, m.encoder_res_blocks),
-                g_a: Decoder::new(p / "g_a", w, m.decoder_res_blocks, 3),
-                g_b: Decoder::new(p / "g_b", w, m.decoder_res_blocks, nir_ch),
+                g_a: Decoder::new(p / "g_a", w, m.decoder_res_blocks, 3, up),
+                g_b: Decoder::new(p / "g_b", w, m.decoder_res_blocks, nir_ch, up),
             },
             Translator::Cyclegan => Kind::Cycle {
                 g_ab: (
                     Encoder::new(p / "g_ab" / "enc", w, m.cyclegan_res_blocks),
-                    Decoder::new(p / "g_ab" / "dec", w, 0, nir_ch),
+                    Decoder::new(p / "g_ab" / "dec", w, 0, nir_ch, up),
                 ),
                 g_ba: (
                     Encoder::new(p / "g_ba" / "enc", w, m.cyclegan_res_blocks),
-                    Decoder::new(p / "g_ba" / "dec", w, 0, 3),
+                    Decoder::new(p / "g_ba" / "dec", w, 0, 3, up),
                 ),
             },
             Translator::None => panic!("SpectralTranslator::new called for translator = none"),

@@ -19,12 +19,15 @@ pub fn tiny_with(sets: &[&str]) -> Config {
 }
 
 /// `../shared/data` (or $XSTEREO_SHARED_DATA), or None with a message saying the test is skipped.
+/// Under `CI=true` the data is always there, so its absence fails the test instead of skipping it.
 pub fn shared_data(sub: &str) -> Option<PathBuf> {
     let root =
         std::env::var("XSTEREO_SHARED_DATA").map(PathBuf::from).unwrap_or_else(|_| repo().join("../shared/data"));
     let p = root.join(sub);
     if p.exists() {
         Some(p)
+    } else if std::env::var("CI").is_ok_and(|v| v == "true") {
+        panic!("{} is absent, and under CI=true the shared real data must be present", p.display());
     } else {
         eprintln!("SKIPPED: {} is absent (the shared real data lies beside the checkout)", p.display());
         None
