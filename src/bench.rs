@@ -83,6 +83,7 @@ pub fn bench_train(
         let (a, b) = hb.to_tensors(device);
         let rep = trainer.train_step(&a, &b, false)?;
         sync(device);
+        trainer.flush()?;
         if i >= warm {
             it_s.push(t0.elapsed().as_secs_f64());
             wait_s.push((loader.waited - waited0).as_secs_f64());

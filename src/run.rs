@@ -160,6 +160,7 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
     let mut window_t = Instant::now();
     let mut window_n = 0u64;
     let mut window_wait = loader.waited;
+    let mut msg: Vec<String> = vec![];
     while trainer.step < total {
         if opts.max_steps.is_some_and(|m| trainer.step - started >= m) {
             break;
@@ -178,21 +179,28 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
         window_n += 1;
         let done = trainer.step;
         bar.set_position(done);
-        let msg: Vec<String> = rep
-            .losses
-            .iter()
-            .filter(|(k, _)| ["d", "g", "smn", "aux"].contains(k))
-            .map(|(k, v)| format!("{k} {v:.3}"))
-            .collect();
-        bar.set_message(format!("{}{}{val_msg}", if warm { "warm-up " } else { "" }, msg.join(" ")));
         if done.is_multiple_of(cfg.train.log_every) || done == total {
+            // The one host read-back of the losses for these log_every iterations (and the NaN guard).
+            let losses = match trainer.flush() {
+                Ok(v) => v,
+                Err(e) => {
+                    bar.abandon();
+                    return Err(e);
+                }
+            };
+            msg = losses
+                .iter()
+                .filter(|(k, _)| ["d", "g", "smn", "aux"].contains(k))
+                .map(|(k, v)| format!("{k} {v:.3}"))
+                .collect();
+            bar.set_message(format!("{}{}{val_msg}", if warm { "warm-up " } else { "" }, msg.join(" ")));
             let secs = window_t.elapsed().as_secs_f64() / window_n.max(1) as f64;
             let wait = (loader.waited - window_wait).as_secs_f64() / window_n.max(1) as f64;
             let mut rec = serde_json::Map::new();
             rec.insert("step".into(), done.into());
             rec.insert("epoch".into(), (step / per_epoch).into());
             rec.insert("phase".into(), (if warm { "warmup" } else { "full" }).into());
-            for (k, v) in &rep.losses {
+            for (k, v) in &losses {
                 rec.insert((*k).into(), serde_json::json!(v));
             }
             rec.insert("lr".into(), cfg.train.lr.into());

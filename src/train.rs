@@ -8,6 +8,11 @@
 //! Warm-up iterations run steps 1-2 only. The STN's inputs are flipped horizontally with probability
 //! flip_prob (each image on its own); the SMN's never (a flip breaks the stereo geometry).
 //! This is the only module that freezes, detaches and steps optimisers.
+//!
+//! No step reads a value back to the host: loss terms stay on the device as detached scalars in the
+//! trainer's pending list, and `Trainer::flush` reads them all back in one transfer (the loop calls it
+//! every `train.log_every` iterations and before every checkpoint). The non-finite guard runs there
+//! and names the step and the term; a checkpoint is written only after its values passed it.
 
 use crate::adam::Adam;
 use crate::checkpoint::{self, TrainState};
@@ -24,10 +29,11 @@ use std::time::Instant;
 use tch::nn::Module;
 use tch::{Device, Kind, Tensor};
 
-/// Loss values of one iteration, by name, and seconds spent in each step.
-#[derive(Debug, Clone, Default)]
+/// Loss terms of one iteration, by name (detached scalars on the device: reading one back is a host
+/// synchronisation, which `Trainer::flush` does once for many iterations), and seconds in each step.
+#[derive(Debug, Default)]
 pub struct StepReport {
-    pub losses: Vec<(&'static str, f64)>,
+    pub losses: Vec<(&'static str, Tensor)>,
     /// Seconds of steps 1..4 (0 for a step that did not run).
     pub step_s: [f64; 4],
 }
@@ -63,25 +69,35 @@ pub struct Trainer {
     pub step: u64,
     /// Synchronise CUDA at step boundaries so that step timings are true (for `bench`).
     pub sync_timing: bool,
+    /// Loss terms not yet read back: (iteration, term, scalar on the device).
+    pub pending: Vec<(u64, &'static str, Tensor)>,
 }
 
-fn value(t: &Tensor) -> f64 {
-    t.double_value(&[])
+/// A loss term as reported: detached, in fp32, still on the device.
+fn value(t: &Tensor) -> Tensor {
+    t.detach().to_kind(Kind::Float)
 }
 
-fn check_finite(name: &str, v: f64, step: u64) -> Result<()> {
-    if !v.is_finite() {
+/// One descent step of `opt` on `loss`; returns the loss as reported (checked for finiteness later,
+/// by `Trainer::flush`, before any checkpoint).
+fn descend(opt: &mut Adam, loss: &Tensor) -> Tensor {
+    opt.minimise(loss);
+    value(loss)
+}
+
+/// The values of `pending` (step, term, scalar), read back in one transfer; an error naming the first
+/// non-finite one.
+pub fn read_back(pending: &[(u64, &'static str, Tensor)]) -> Result<Vec<(u64, &'static str, f64)>> {
+    if pending.is_empty() {
+        return Ok(vec![]);
+    }
+    let all = Tensor::stack(&pending.iter().map(|p| p.2.reshape([1])).collect::<Vec<_>>(), 0).to_kind(Kind::Double);
+    let values = Vec::<f64>::try_from(all.view([-1]).to_device(Device::Cpu))?;
+    let out: Vec<_> = pending.iter().zip(values).map(|((step, name, _), v)| (*step, *name, v)).collect();
+    if let Some((step, name, v)) = out.iter().find(|p| !p.2.is_finite()) {
         bail!("non-finite loss at step {step}: {name} = {v}; stopping (the last good checkpoint is kept)");
     }
-    Ok(())
-}
-
-/// One descent step of `opt` on `loss`, unless the loss is not finite; returns its value.
-fn descend(opt: &mut Adam, loss: &Tensor, name: &str, step: u64) -> Result<f64> {
-    let v = value(loss);
-    check_finite(name, v, step)?;
-    opt.minimise(loss);
-    Ok(v)
+    Ok(out)
 }
 
 /// Flips each image of `x` [N,C,H,W] horizontally with probability p.
@@ -130,6 +146,7 @@ impl Trainer {
             seed,
             step: 0,
             sync_timing: false,
+            pending: vec![],
         }
     }
 
@@ -190,27 +207,37 @@ impl Trainer {
 
     /// One iteration on a batch: left VIS, right NIR, [N,3,H,W] in [-1, 1], on the trainer's device.
     /// Warm-up iterations run steps 1-2 only (a config without a translator has no warm-up).
+    /// Its loss terms join `pending` (read back by `flush`); the report keeps them too.
     pub fn train_step(&mut self, a: &Tensor, b: &Tensor, warmup: bool) -> Result<StepReport> {
         let mut rep = StepReport::default();
         let mut t0 = Instant::now();
-        if let Some(pass) = self.gan_forward(a, b) {
-            self.step_discriminators(&pass, &mut rep)?;
+        let gan = self.gan_forward(a, b);
+        if let Some(pass) = &gan {
+            self.step_discriminators(pass, &mut rep)?;
             rep.step_s[0] = self.lap(&mut t0);
-            self.step_translators(&pass, &mut rep)?;
+            self.step_translators(pass, &mut rep)?;
             rep.step_s[1] = self.lap(&mut t0);
-            if warmup {
-                self.step += 1;
-                return Ok(rep);
+        }
+        if gan.is_none() || !warmup {
+            let smn = self.step_smn(a, b, &mut rep)?;
+            rep.step_s[2] = self.lap(&mut t0);
+            if self.opt_aux.is_some() {
+                self.step_aux(a, b, &smn, &mut rep)?;
+                rep.step_s[3] = self.lap(&mut t0);
             }
         }
-        let smn = self.step_smn(a, b, &mut rep)?;
-        rep.step_s[2] = self.lap(&mut t0);
-        if self.opt_aux.is_some() {
-            self.step_aux(a, b, &smn, &mut rep)?;
-            rep.step_s[3] = self.lap(&mut t0);
-        }
+        let step = self.step;
+        self.pending.extend(rep.losses.iter().map(|(k, v)| (step, *k, v.shallow_clone())));
         self.step += 1;
         Ok(rep)
+    }
+
+    /// Reads the pending loss terms back (one host synchronisation) and clears them: the last
+    /// iteration's values, or an error naming the iteration and term of the first non-finite one.
+    pub fn flush(&mut self) -> Result<Vec<(&'static str, f64)>> {
+        let values = read_back(&std::mem::take(&mut self.pending))?;
+        let last = values.last().map(|v| v.0);
+        Ok(values.into_iter().filter(|v| Some(v.0) == last).map(|v| (v.1, v.2)).collect())
     }
 
     /// The STN's forward pass for the GAN steps, on randomly flipped inputs (None without an STN).
@@ -238,7 +265,7 @@ impl Trainer {
         let loss_d_a = scores(d_a, &pass.a_in, &pooled_a);
         let loss_d_b = scores(d_b, &pass.b_in, &pooled_b);
         let loss = (loss_d_a + loss_d_b) * self.cfg.loss.lambda_d;
-        let v = descend(opt, &loss, "d", self.step)?;
+        let v = descend(opt, &loss);
         rep.losses.push(("d", v));
         Ok(())
     }
@@ -258,9 +285,9 @@ impl Trainer {
             rep.losses.push(("g_rec", value(&rec)));
             loss = &loss + rec * l.lambda_r;
         }
-        let r = descend(opt, &loss, "g", self.step);
+        let r = descend(opt, &loss);
         self.nets.disc_vs.unfreeze();
-        rep.losses.extend([("g_adv", value(&adv)), ("g_cyc", value(&cyc)), ("g", r?)]);
+        rep.losses.extend([("g_adv", value(&adv)), ("g_cyc", value(&cyc)), ("g", r)]);
         Ok(())
     }
 
@@ -282,7 +309,7 @@ impl Trainer {
         let disp = self.nets.smn.forward(&x);
         let (sup_l, sup_r) = self.supervision(a, b, fake_nir_l.as_ref(), fake_vis_r.as_ref());
         let sl = losses::smn_loss(&disp, &sup_l, &sup_r, &SmnWeights::from(&self.cfg.loss));
-        let v = descend(&mut self.opt_s, &sl.total, "smn", self.step)?;
+        let v = descend(&mut self.opt_s, &sl.total);
         rep.losses.extend([
             ("smn", v),
             ("smn_ap", value(&sl.ap)),
@@ -303,7 +330,7 @@ impl Trainer {
         let alpha = self.cfg.loss.alpha_aux * aux_ramp(self.opt_s.t, self.cfg.loss.aux_ramp);
         let opt = self.opt_aux.as_mut().unwrap();
         let loss = losses::aux_loss(fb, b, fa, a, &d_l, &d_r, alpha);
-        let v = descend(opt, &loss, "aux", self.step)?;
+        let v = descend(opt, &loss);
         rep.losses.push(("aux", v));
         Ok(())
     }
@@ -345,7 +372,10 @@ impl Trainer {
         }
     }
 
-    pub fn save(&self, run: &Path, epoch: u64) -> Result<std::path::PathBuf> {
+    /// Writes a checkpoint, after the pending loss terms passed the non-finite guard (a run that went
+    /// non-finite keeps its last good checkpoint).
+    pub fn save(&mut self, run: &Path, epoch: u64) -> Result<std::path::PathBuf> {
+        read_back(&self.pending)?;
         let mut optim = vec![];
         for o in
             [self.opt_d.as_ref(), self.opt_g.as_ref(), Some(&self.opt_s), self.opt_aux.as_ref()].into_iter().flatten()

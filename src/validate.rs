@@ -118,28 +118,29 @@ pub fn read_aligned(root: &Path, max: usize, w: usize, h: usize) -> Result<Vec<A
     Ok(out)
 }
 
-/// (L1, SSIM) means of `f(vis)` against the NIR over the pairs.
-fn score_pairs(pairs: &[AlignedPair], mut f: impl FnMut(&Image) -> Result<Image>) -> Result<(f64, f64)> {
+/// (L1, SSIM) means of `f(vis)` against the NIR over (VIS, NIR) views.
+fn score_views<'a>(
+    views: impl ExactSizeIterator<Item = (&'a Image, &'a Image)>,
+    mut f: impl FnMut(&Image) -> Result<Image>,
+) -> Result<(f64, f64)> {
+    let n = views.len().max(1) as f64;
     let (mut l1, mut ssim) = (0.0, 0.0);
-    for p in pairs {
-        let (a, b) = image_scores(&f(&p.vis)?, &p.nir);
+    for (vis, nir) in views {
+        let (a, b) = image_scores(&f(vis)?, nir);
         l1 += a;
         ssim += b;
     }
-    let n = pairs.len().max(1) as f64;
     Ok((l1 / n, ssim / n))
 }
 
-/// `score_pairs` for procedural scenes: the left view's translation against its exact NIR.
-fn score_scenes(scenes: &[ProceduralScene], f: impl Fn(&Image) -> Result<Image>) -> Result<(f64, f64)> {
-    let (mut l1, mut ssim) = (0.0, 0.0);
-    for s in scenes {
-        let (a, b) = image_scores(&f(&s.vis)?, &s.nir);
-        l1 += a;
-        ssim += b;
-    }
-    let n = scenes.len().max(1) as f64;
-    Ok((l1 / n, ssim / n))
+/// `score_views` over aligned pairs.
+fn score_pairs(pairs: &[AlignedPair], f: impl FnMut(&Image) -> Result<Image>) -> Result<(f64, f64)> {
+    score_views(pairs.iter().map(|p| (&p.vis, &p.nir)), f)
+}
+
+/// `score_views` over procedural scenes: the left view's translation against its exact NIR.
+fn score_scenes(scenes: &[ProceduralScene], f: impl FnMut(&Image) -> Result<Image>) -> Result<(f64, f64)> {
+    score_views(scenes.iter().map(|s| (&s.vis, &s.nir)), f)
 }
 
 /// The SMN's appearance term (SSIM + L1, the loss's own weights) of the left image `left` against the
@@ -223,15 +224,24 @@ impl Validator {
         if !self.procedural.is_empty() {
             let (l1, ssim) = score_scenes(&self.procedural, grey)?;
             out.extend([("trans_proc_l1_grey".into(), l1), ("trans_proc_ssim_grey".into(), ssim)]);
-            let wt = losses::SmnWeights::from(&cfg.loss);
-            let ratio = |f: &dyn Fn(&ProceduralScene) -> Image| {
-                let r: f64 = self.procedural.iter().map(|s| supervision_ratio(&f(s), &s.right_nir, &s.disp, &wt)).sum();
-                r / self.procedural.len() as f64
-            };
-            out.push(("sup_nir_ratio_true".into(), ratio(&|s| s.nir.clone())));
-            out.push(("sup_nir_ratio_grey".into(), ratio(&|s| s.vis.to_grey())));
+            out.push(("sup_nir_ratio_true".into(), self.mean_supervision_ratio(cfg, |s| Ok(s.nir.clone()))?));
+            out.push(("sup_nir_ratio_grey".into(), self.mean_supervision_ratio(cfg, |s| Ok(s.vis.to_grey()))?));
         }
         Ok(out)
+    }
+
+    /// `supervision_ratio` of `left(scene)` against each procedural scene's right NIR, averaged.
+    fn mean_supervision_ratio(
+        &self,
+        cfg: &Config,
+        mut left: impl FnMut(&ProceduralScene) -> Result<Image>,
+    ) -> Result<f64> {
+        let wt = losses::SmnWeights::from(&cfg.loss);
+        let mut sum = 0.0;
+        for s in &self.procedural {
+            sum += supervision_ratio(&left(s)?, &s.right_nir, &s.disp, &wt);
+        }
+        Ok(sum / self.procedural.len().max(1) as f64)
     }
 
     /// Scores the networks: matching metrics (`val_*`) and translation metrics (`trans_*`).
@@ -263,20 +273,12 @@ impl Validator {
                 out.extend([("trans_real_l1".into(), l1), ("trans_real_ssim".into(), ssim)]);
             }
             if !self.procedural.is_empty() {
-                let fakes = self.procedural.iter().map(|s| fake(&s.vis)).collect::<Result<Vec<_>>>()?;
-                let (mut l1, mut ssim, mut ratio) = (0.0, 0.0, 0.0);
-                let wt = losses::SmnWeights::from(&cfg.loss);
-                for (s, f) in self.procedural.iter().zip(&fakes) {
-                    let (a, b) = image_scores(f, &s.nir);
-                    l1 += a;
-                    ssim += b;
-                    ratio += supervision_ratio(f, &s.right_nir, &s.disp, &wt);
-                }
-                let n = fakes.len() as f64;
+                let (l1, ssim) = score_scenes(&self.procedural, fake)?;
+                let ratio = self.mean_supervision_ratio(cfg, |s| fake(&s.vis))?;
                 out.extend([
-                    ("trans_proc_l1".into(), l1 / n),
-                    ("trans_proc_ssim".into(), ssim / n),
-                    ("sup_nir_ratio".into(), ratio / n),
+                    ("trans_proc_l1".into(), l1),
+                    ("trans_proc_ssim".into(), ssim),
+                    ("sup_nir_ratio".into(), ratio),
                 ]);
             }
         }

@@ -182,9 +182,26 @@ fn a_non_finite_loss_stops_with_the_step_and_term() {
     let cfg = tiny_with(&[]);
     let mut t = Trainer::new(&cfg, Device::Cpu, 5);
     let (a, b) = batch();
+    // Two good iterations: their terms wait on the device, and one flush reads them all back.
+    t.train_step(&a, &b, false).unwrap();
+    t.train_step(&a, &b, false).unwrap();
+    let per_step = t.pending.len() / 2;
+    assert!(per_step >= 10 && t.pending.iter().filter(|p| p.0 == 1).count() == per_step, "{}", t.pending.len());
+    let last = t.flush().unwrap();
+    assert!(t.pending.is_empty());
+    assert_eq!(last.len(), per_step, "flush returns the last iteration's terms");
+    assert!(last.iter().any(|(k, v)| *k == "smn" && v.is_finite()));
+    // A non-finite iteration: the guard at the next flush names its step and term, and no checkpoint
+    // is written after it.
     let bad = &a * f64::NAN;
-    let e = format!("{:#}", t.train_step(&bad, &b, false).unwrap_err());
-    assert!(e.contains("non-finite loss at step 0") && e.contains("d ="), "{e}");
+    t.train_step(&bad, &b, false).unwrap();
+    t.train_step(&a, &b, false).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let e = format!("{:#}", t.save(dir.path(), 0).unwrap_err());
+    assert!(e.contains("non-finite loss at step 2") && e.contains("d ="), "{e}");
+    assert!(!dir.path().join("checkpoints").exists(), "no checkpoint after a non-finite loss");
+    let e = format!("{:#}", t.flush().unwrap_err());
+    assert!(e.contains("non-finite loss at step 2") && e.contains("d ="), "{e}");
     assert!(t.nets.disc_vs.trainable_variables().iter().all(|v| v.requires_grad()));
 }
 
