@@ -6,7 +6,8 @@
 # on the test pairs, Only SMN and the full method (ablate, same seed and budget), and the same-spectrum
 # control (Only SMN trained and tested with the right view in VIS: what matching can reach when the
 # spectra agree), and StereoSGBM on the full method's fake NIR of the left view against the real NIR
-# (how well a same-spectrum matcher does on the translation).
+# (how well a same-spectrum matcher does on the translation), and on the left view's true NIR (what a
+# perfect translator would give).
 # Usage: scripts/protocol.sh [OUT] [extra settings for every row, e.g. --set train.iterations=800]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -46,7 +47,16 @@ for s in "$out"/test/*/; do
   n=$(basename "$s"); mkdir -p "$fake/pairs/$n"
   cp "$fake/raw/$n.fake_nir.png" "$fake/pairs/$n/left.png"; cp "$s/right.png" "$s/disp.pfm" "$fake/pairs/$n/"
 done
+# The ceiling of any translation: SGBM on the left view's true NIR (a perfect translator) against the
+# right NIR.
+true_nir="$out/true_nir"
+rm -rf "$true_nir"
+for s in "$out"/test/*/; do
+  n=$(basename "$s"); mkdir -p "$true_nir/$n"
+  cp "$s/left_nir.png" "$true_nir/$n/left.png"; cp "$s/right.png" "$s/disp.pfm" "$true_nir/$n/"
+done
 "$venv/bin/python" scripts/sgbm.py "$out/fake_nir/pairs" > "$out/sgbm_fake_nir.json"
+"$venv/bin/python" scripts/sgbm.py "$true_nir" > "$out/sgbm_true_nir.json"
 "$venv/bin/python" scripts/sgbm.py "$out/test" > "$out/sgbm_nir.json"
 "$venv/bin/python" scripts/sgbm.py "$out/test_vis" > "$out/sgbm_vis.json"
 python3 - "$out" <<'PY'
@@ -63,8 +73,19 @@ def row(name, right, m):
     lines.append(f"| {name} | {right} | {m['epe']:.2f} | {m['bad2']:.1f} | {m['bad3']:.1f} | {ok} |")
 row("StereoSGBM", "NIR", json.load(open(f"{out}/sgbm_nir.json"))["mean"])
 row("StereoSGBM on the full method's fake NIR of the left view", "NIR", json.load(open(f"{out}/sgbm_fake_nir.json"))["mean"])
+row("StereoSGBM on the left view's true NIR (a perfect translator)", "NIR", json.load(open(f"{out}/sgbm_true_nir.json"))["mean"])
 row("StereoSGBM", "VIS (same spectrum)", json.load(open(f"{out}/sgbm_vis.json"))["mean"])
 row("Only SMN, same-spectrum control", "VIS (same spectrum)", json.load(open(f"{out}/same_spectrum.json"))["mean"])
+# The full method's translation at its best checkpoint (validation scenes), beside the references.
+best = json.load(open(f"{out}/ablate/stnf_smn_aux/best/val.json"))
+refs = next(json.loads(l) for l in open(f"{out}/ablate/stnf_smn_aux/metrics.jsonl") if '"reference"' in l)
+lines += ["", "| Left view given to the NIR supervision (validation scenes) | L1 to the true NIR | SSIM | "
+          "sup_nir_ratio |", "|---|---|---|---|",
+          f"| the full method's fake NIR (best checkpoint, step {best['step']}) | {best['trans_proc_l1']:.3f} | "
+          f"{best['trans_proc_ssim']:.3f} | {best['sup_nir_ratio']:.3f} |",
+          f"| grey VIS | {refs['trans_proc_l1_grey']:.3f} | {refs['trans_proc_ssim_grey']:.3f} | "
+          f"{refs['sup_nir_ratio_grey']:.3f} |",
+          f"| the true NIR (a perfect translator) | 0 | 1 | {refs['sup_nir_ratio_true']:.3f} |"]
 open(f"{out}/protocol.md", "w").write("\n".join(lines) + "\n")
 print("\n".join(lines))
 PY

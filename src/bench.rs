@@ -5,7 +5,11 @@
 //! and the SMN loss alone, forward and backward.
 
 use crate::config::Config;
-use crate::data::{loader::Loader, procedural::ProceduralSource, Prepare};
+use crate::data::{
+    loader::{Loader, LoaderOptions},
+    procedural::ProceduralSource,
+    Prepare,
+};
 use crate::device::device_name;
 use crate::losses::{smn_loss, SmnWeights};
 use crate::models::Disparities;
@@ -62,16 +66,8 @@ pub fn bench_train(
         cfg.data.width as usize,
         cfg.data.height as usize,
     ));
-    let mut loader = Loader::new(
-        src,
-        Prepare::from_config(cfg),
-        cfg.train.batch,
-        seed,
-        0,
-        cfg.data.workers,
-        cfg.data.prefetch,
-        false,
-    );
+    let opts = LoaderOptions { skip_bad: false, ..LoaderOptions::from_config(cfg, seed, 0) };
+    let mut loader = Loader::new(src, Prepare::from_config(cfg), opts);
     let mut trainer = Trainer::new(cfg, device, seed);
     trainer.sync_timing = true;
     let (mut it_s, mut steps): (Vec<f64>, [Vec<f64>; 4]) = (vec![], Default::default());

@@ -50,7 +50,7 @@ pub enum Supervision {
     Cross,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum DataFormat {
     /// Procedural cross-spectral scenes made on the fly from a seed (the embedded default).
@@ -60,6 +60,7 @@ pub enum DataFormat {
     /// A list file of `left right [disp]` lines, paths relative to the list's folder.
     List,
     /// PittsStereo-RGBNIR: `lists/`, `data/<collection>/RGBResize`, `NIRResize`, `Keypoint`.
+    #[value(alias = "pitts")]
     Pittsstereo,
 }
 
@@ -80,7 +81,7 @@ pub enum ValFormat {
 }
 
 /// The spectrum of the right view of procedural scenes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Spectrum {
     Nir,

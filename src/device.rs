@@ -4,6 +4,9 @@ use anyhow::{bail, Result};
 use tch::Device;
 
 /// Parses a device name; `auto` is CUDA:0 where libtorch sees a GPU, else the CPU.
+/// The libtorch this build is pinned to (`scripts/libtorch.sh` installs it; checkpoints record it).
+pub const LIBTORCH_VERSION: &str = "2.11.0";
+
 pub fn parse_device(name: &str) -> Result<Device> {
     let name = name.trim().to_ascii_lowercase();
     let dev = match name.as_str() {

@@ -52,133 +52,171 @@ struct ConfigArgs {
 #[derive(Subcommand)]
 enum Cmd {
     /// Train the STN and SMN with the paper's four-step iterative optimisation.
-    Train {
-        #[command(flatten)]
-        cfg: ConfigArgs,
-        /// Training data root (sets data.root; a procedural config switches to the folder layout).
-        #[arg(long)]
-        data: Option<PathBuf>,
-        /// Layout of --data: folder, list, pittsstereo or procedural.
-        #[arg(long)]
-        format: Option<String>,
-        /// Run folder (default checkpoints/<config name>).
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// Continue the run in this folder from its newest checkpoint (optimisers and data order included).
-        #[arg(long)]
-        resume: Option<PathBuf>,
-        /// Start again in a run folder that already holds checkpoints.
-        #[arg(long)]
-        overwrite: bool,
-        /// Skip unreadable samples instead of stopping (their count is reported).
-        #[arg(long)]
-        skip_bad: bool,
-        /// No progress bar.
-        #[arg(long)]
-        quiet: bool,
-        /// Stop after this many iterations in this process (resume later).
-        #[arg(long)]
-        max_steps: Option<u64>,
-        /// Start from the weights of this checkpoint (or run folder), with fresh optimisers and schedule:
-        /// fine-tune a trained model on a new rig's unlabeled pairs.
-        #[arg(long)]
-        init: Option<PathBuf>,
-    },
+    Train(TrainArgs),
     /// Disparity of VIS/NIR pairs from a trained checkpoint, written as PFM (and PNG).
-    Infer {
-        /// Left (VIS) image.
-        left: Option<PathBuf>,
-        /// Right (NIR) image.
-        right: Option<PathBuf>,
-        /// Output PFM for a single pair.
-        #[arg(short, long)]
-        output: Option<PathBuf>,
-        /// Also write a colour-mapped PNG with its range.
-        #[arg(long)]
-        png: Option<PathBuf>,
-        /// Checkpoint folder, or run folder (its newest checkpoint).
-        #[arg(long, default_value = "checkpoints/default")]
-        checkpoint: PathBuf,
-        /// Folder layout (<root>/<scene>/left.png, right.png): infer every scene.
-        #[arg(long)]
-        folder: Option<PathBuf>,
-        /// List file of `left right` lines: infer every pair.
-        #[arg(long)]
-        list: Option<PathBuf>,
-        /// Output folder for --folder / --list (one <name>.pfm and <name>.png each; every output option
-        /// below then names a suffix: `--depth depth.pfm` writes <name>.depth.pfm).
-        #[arg(long)]
-        out_dir: Option<PathBuf>,
-        #[command(flatten)]
-        extra: Box<OutputArgs>,
-    },
+    Infer(InferArgs),
     /// Evaluate a checkpoint: per-material RMSE (PittsStereo) or dense RMSE, EPE, bad-1/2/3.
-    Eval {
-        #[arg(long, default_value = "checkpoints/default")]
-        checkpoint: PathBuf,
-        #[arg(long)]
-        data: PathBuf,
-        /// pittsstereo, folder, or aligned (the translator's fake NIR on pixel-aligned RGB/NIR pairs).
-        #[arg(long, default_value = "folder")]
-        format: String,
-        /// PittsStereo collections to evaluate (default: the four test collections).
-        #[arg(long)]
-        collections: Vec<String>,
-        /// Write the results as JSON.
-        #[arg(long)]
-        json: Option<PathBuf>,
-    },
+    Eval(EvalArgs),
     /// Train and evaluate every row of the paper's ablation table; write one table (Markdown and CSV).
-    Ablate {
-        #[command(flatten)]
-        cfg: ConfigArgs,
-        /// Folder of the row overlays.
-        #[arg(long, default_value = "configs/ablations")]
-        overlays: PathBuf,
-        /// Rows to run (default: all five).
-        #[arg(long)]
-        rows: Vec<String>,
-        /// Evaluation data (held out).
-        #[arg(long)]
-        eval_data: PathBuf,
-        #[arg(long, default_value = "folder")]
-        eval_format: String,
-        #[arg(long, default_value = "checkpoints/ablate")]
-        out: PathBuf,
-        #[arg(long)]
-        quiet: bool,
-    },
+    Ablate(AblateArgs),
     /// Make cross-spectral data with exact ground truth.
     Simulate {
         #[command(subcommand)]
         what: SimCmd,
     },
     /// Parameter counts of every network and output shapes at the configured input size.
-    Summary {
-        #[command(flatten)]
-        cfg: ConfigArgs,
-        /// Counts only.
-        #[arg(long)]
-        no_shapes: bool,
-    },
+    Summary(SummaryArgs),
     /// Time training steps, inference, data waiting and peak memory (one JSON line).
-    Bench {
-        #[command(flatten)]
-        cfg: ConfigArgs,
-        /// Input size WxH (sets data.width/height, no crop).
-        #[arg(long)]
-        size: Option<String>,
-        /// train (the four steps and inference), losses (warper and SMN loss) or convs (the residual
-        /// blocks' convolution and the image head in each of their forms).
-        #[arg(long, default_value = "train")]
-        what: String,
-        /// Timed iterations.
-        #[arg(long, default_value_t = 5)]
-        iters: usize,
-        /// Untimed iterations first.
-        #[arg(long, default_value_t = 2)]
-        warmup: usize,
-    },
+    Bench(BenchArgs),
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    #[command(flatten)]
+    cfg: ConfigArgs,
+    /// Training data root (sets data.root; a procedural config switches to the folder layout).
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Layout of --data.
+    #[arg(long, value_enum, ignore_case = true)]
+    format: Option<DataFormat>,
+    /// Run folder (default checkpoints/<config name>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Continue the run in this folder from its newest checkpoint (optimisers and data order included).
+    #[arg(long)]
+    resume: Option<PathBuf>,
+    /// Start again in a run folder that already holds checkpoints.
+    #[arg(long)]
+    overwrite: bool,
+    /// Skip unreadable samples instead of stopping (their count is reported).
+    #[arg(long)]
+    skip_bad: bool,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+    /// Stop after this many iterations in this process (resume later).
+    #[arg(long)]
+    max_steps: Option<u64>,
+    /// Start from the weights of this checkpoint (or run folder), with fresh optimisers and schedule:
+    /// fine-tune a trained model on a new rig's unlabeled pairs.
+    #[arg(long)]
+    init: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct InferArgs {
+    /// Left (VIS) image.
+    left: Option<PathBuf>,
+    /// Right (NIR) image.
+    right: Option<PathBuf>,
+    /// Output PFM for a single pair.
+    #[arg(short, long)]
+    output: Option<PathBuf>,
+    /// Also write a colour-mapped PNG with its range.
+    #[arg(long)]
+    png: Option<PathBuf>,
+    /// Checkpoint folder, or run folder (its newest checkpoint).
+    #[arg(long, default_value = "checkpoints/default")]
+    checkpoint: PathBuf,
+    /// Folder layout (<root>/<scene>/left.png, right.png): infer every scene.
+    #[arg(long)]
+    folder: Option<PathBuf>,
+    /// List file of `left right` lines: infer every pair.
+    #[arg(long)]
+    list: Option<PathBuf>,
+    /// Output folder for --folder / --list (one <name>.pfm and <name>.png each; every output option
+    /// below then names a suffix: `--depth depth.pfm` writes <name>.depth.pfm).
+    #[arg(long)]
+    out_dir: Option<PathBuf>,
+    #[command(flatten)]
+    extra: Box<OutputArgs>,
+}
+
+/// What `eval` scores.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum EvalFormat {
+    /// Folder layout with disp.pfm / disp.png: dense RMSE, EPE, bad-1/2/3.
+    Folder,
+    /// PittsStereo-RGBNIR keypoints: per-material RMSE.
+    #[value(alias = "pitts")]
+    Pittsstereo,
+    /// The translator's fake NIR on pixel-aligned RGB/NIR pairs (<key>_rgb.*, <key>_nir.*).
+    Aligned,
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    #[arg(long, default_value = "checkpoints/default")]
+    checkpoint: PathBuf,
+    #[arg(long)]
+    data: PathBuf,
+    #[arg(long, value_enum, ignore_case = true, default_value = "folder")]
+    format: EvalFormat,
+    /// PittsStereo collections to evaluate (default: the four test collections).
+    #[arg(long)]
+    collections: Vec<String>,
+    /// Write the results as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct AblateArgs {
+    #[command(flatten)]
+    cfg: ConfigArgs,
+    /// Folder of the row overlays.
+    #[arg(long, default_value = "configs/ablations")]
+    overlays: PathBuf,
+    /// Rows to run (default: all five).
+    #[arg(long)]
+    rows: Vec<String>,
+    /// Evaluation data (held out).
+    #[arg(long)]
+    eval_data: PathBuf,
+    #[arg(long, value_enum, ignore_case = true, default_value = "folder")]
+    eval_format: DataFormat,
+    #[arg(long, default_value = "checkpoints/ablate")]
+    out: PathBuf,
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Args)]
+struct SummaryArgs {
+    #[command(flatten)]
+    cfg: ConfigArgs,
+    /// Counts only.
+    #[arg(long)]
+    no_shapes: bool,
+}
+
+/// What `bench` times.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum BenchWhat {
+    /// The four steps and inference.
+    Train,
+    /// The warper and the SMN loss.
+    Losses,
+    /// The residual blocks' convolution and the image head in each of their forms.
+    Convs,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    #[command(flatten)]
+    cfg: ConfigArgs,
+    /// Input size WxH (sets data.width/height, no crop).
+    #[arg(long, value_parser = parse_size)]
+    size: Option<(usize, usize)>,
+    #[arg(long, value_enum, default_value = "train")]
+    what: BenchWhat,
+    /// Timed iterations.
+    #[arg(long, default_value_t = 5)]
+    iters: usize,
+    /// Untimed iterations first.
+    #[arg(long, default_value_t = 2)]
+    warmup: usize,
 }
 
 #[derive(Subcommand)]
@@ -197,12 +235,12 @@ enum SimCmd {
     Procedural {
         #[arg(long, default_value_t = 16)]
         count: usize,
-        #[arg(long, default_value = "512x384")]
-        size: String,
+        #[arg(long, default_value = "512x384", value_parser = parse_size)]
+        size: (usize, usize),
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// The right view's spectrum: nir (cross-spectral) or vis (the same-spectrum control).
-        #[arg(long, default_value = "nir", value_parser = parse_spectrum)]
+        #[arg(long, value_enum, default_value = "nir")]
         right: Spectrum,
         #[arg(long)]
         out: PathBuf,
@@ -290,14 +328,7 @@ impl OutputArgs {
     }
 }
 
-fn parse_spectrum(s: &str) -> Result<Spectrum> {
-    Ok(match s {
-        "nir" => Spectrum::Nir,
-        "vis" => Spectrum::Vis,
-        _ => bail!("spectrum {s:?}: expected nir or vis"),
-    })
-}
-
+/// `WxH`, for `--size`.
 fn parse_size(s: &str) -> Result<(usize, usize)> {
     let (w, h) = s.split_once(['x', 'X']).with_context(|| format!("size {s:?}: expected WxH"))?;
     Ok((
@@ -306,20 +337,8 @@ fn parse_size(s: &str) -> Result<(usize, usize)> {
     ))
 }
 
-fn parse_format(s: &str) -> Result<DataFormat> {
-    Ok(match s.to_ascii_lowercase().as_str() {
-        "folder" => DataFormat::Folder,
-        "list" => DataFormat::List,
-        "pittsstereo" | "pitts" => DataFormat::Pittsstereo,
-        "procedural" => DataFormat::Procedural,
-        _ => bail!("format {s:?}: expected folder, list, pittsstereo or procedural"),
-    })
-}
-
-fn load_config(a: &ConfigArgs, extra: &[String]) -> Result<Config> {
-    let mut sets = a.set.clone();
-    sets.extend_from_slice(extra);
-    Config::load(a.config.as_deref(), &a.overlay, &sets)
+fn load_config(a: &ConfigArgs) -> Result<Config> {
+    Config::load(a.config.as_deref(), &a.overlay, &a.set)
 }
 
 fn bar(n: u64) -> ProgressBar {
@@ -399,7 +418,7 @@ fn main() {
     device::tune_cpu_allocator();
     let cli = Cli::parse();
     // infer prints only its result unless -v (its library calls log at info for the trainer's sake).
-    let quiet = matches!(cli.cmd, Cmd::Infer { .. });
+    let quiet = matches!(cli.cmd, Cmd::Infer(_));
     let level = match cli.global.verbose {
         0 if quiet => "warn",
         0 => "info",
@@ -423,214 +442,219 @@ fn main() {
 fn run_cli(cli: Cli) -> Result<()> {
     let g = cli.global;
     let threads = device::set_threads(g.threads);
-    let dev = || device::parse_device(&g.device);
     match cli.cmd {
-        Cmd::Train { cfg, data, format, out, resume, overwrite, skip_bad, quiet, max_steps, init } => {
-            let mut extra = vec![];
-            if let Some(d) = &data {
-                extra.push(format!("data.root={:?}", d.display().to_string()));
-            }
-            if let Some(f) = &format {
-                let f = parse_format(f)?;
-                extra.push(format!("data.format={:?}", format!("{f:?}").to_lowercase()));
-            }
-            if skip_bad {
-                extra.push("data.skip_bad=true".into());
-            }
-            let mut config = if let Some(r) = &resume {
-                // A resumed run keeps its resolved config unless a preset is given; overlays and --set apply on top.
-                let base = match &cfg.config {
-                    Some(c) => c.clone(),
-                    None => r.join("config.toml"),
-                };
-                if !base.exists() {
-                    bail!("--resume {}: no config.toml in that folder (is it a run folder?)", r.display());
-                }
-                let mut sets = cfg.set.clone();
-                sets.extend(extra.clone());
-                Config::load(Some(&base), &cfg.overlay, &sets)?
-            } else {
-                load_config(&cfg, &extra)?
-            };
-            if data.is_some() && format.is_none() && config.data.format == DataFormat::Procedural {
-                config.data.format = DataFormat::Folder;
-                config.validate()?;
-            }
-            let run_dir = match (&resume, &out) {
-                (Some(r), _) => r.clone(),
-                (None, Some(o)) => o.clone(),
-                (None, None) => {
-                    let mut name = cfg
-                        .config
-                        .as_ref()
-                        .and_then(|c| c.file_stem())
-                        .map(|s| s.to_string_lossy().to_string())
-                        .unwrap_or_else(|| "paper".into());
-                    for o in &cfg.overlay {
-                        name.push('-');
-                        name.push_str(&o.file_stem().unwrap_or_default().to_string_lossy());
-                    }
-                    PathBuf::from("checkpoints").join(name)
-                }
-            };
-            let ckpt = run::train(run::TrainOptions {
-                cfg: config,
-                run_dir,
-                resume: resume.is_some(),
-                overwrite,
-                device: dev()?,
-                seed: g.seed,
-                quiet,
-                max_steps,
-                init,
-            })?;
-            println!("{}", ckpt.display());
+        Cmd::Train(a) => train(&g, a),
+        Cmd::Infer(a) => infer_cmd(&g, a),
+        Cmd::Eval(a) => eval_cmd(&g, a),
+        Cmd::Ablate(a) => ablate_cmd(&g, a),
+        Cmd::Simulate { what } => simulate_cmd(what),
+        Cmd::Summary(a) => {
+            print!("{}", summary::report(&load_config(&a.cfg)?, !a.no_shapes));
+            Ok(())
         }
-        Cmd::Infer { left, right, output, png, checkpoint, folder, list, out_dir, extra } => {
-            let model = infer::Model::load(&checkpoint, dev()?)?;
-            tracing::info!("checkpoint {}", model.checkpoint.display());
-            if let (Some(l), Some(r)) = (&left, &right) {
-                let out = output.context("infer LEFT RIGHT needs -o OUT.pfm")?;
-                let range = write_outputs(&model, l, r, &out, png.as_deref(), &extra)?;
-                println!(
-                    "disparity written to {} (range {:.2} to {:.2} px){}",
-                    out.display(),
-                    range.0,
-                    range.1,
-                    png.map(|p| format!(", picture {}", p.display())).unwrap_or_default()
-                );
-            } else if folder.is_some() || list.is_some() {
-                let out_dir = out_dir.context("--folder / --list need --out-dir")?;
-                let entries = match (&folder, &list) {
-                    (Some(f), _) => data::folder::FolderSource::open(f)?.entries,
-                    (_, Some(l)) => data::folder::FolderSource::open_list(l)?.entries,
-                    _ => unreachable!(),
-                };
-                let b = bar(entries.len() as u64);
-                for e in &entries {
-                    write_outputs(
-                        &model,
-                        &e.left,
-                        &e.right,
-                        &out_dir.join(format!("{}.pfm", e.name)),
-                        Some(&out_dir.join(format!("{}.png", e.name))),
-                        &extra.in_folder(&out_dir, &e.name),
-                    )?;
-                    b.inc(1);
-                }
-                b.finish();
-                println!("{} disparity maps written to {}", entries.len(), out_dir.display());
-            } else {
-                bail!("infer needs LEFT RIGHT -o OUT.pfm, or --folder ROOT / --list FILE with --out-dir DIR");
+        Cmd::Bench(a) => bench_cmd(&g, a, threads),
+    }
+}
+
+fn device_of(g: &Global) -> Result<tch::Device> {
+    device::parse_device(&g.device)
+}
+
+/// The run's config: the preset (a resumed run's own config.toml unless a preset is given), overlays
+/// and --set, then the flags, which win.
+fn train_config(a: &TrainArgs) -> Result<Config> {
+    let mut config = match &a.resume {
+        Some(r) => {
+            let base = a.cfg.config.clone().unwrap_or_else(|| r.join("config.toml"));
+            if !base.exists() {
+                bail!("--resume {}: no config.toml in that folder (is it a run folder?)", r.display());
             }
+            Config::load(Some(&base), &a.cfg.overlay, &a.cfg.set)?
         }
-        Cmd::Eval { checkpoint, data: root, format, collections, json } => {
-            let model = infer::Model::load(&checkpoint, dev()?)?;
-            let name = model.checkpoint.display().to_string();
-            if format == "aligned" {
-                // Translation quality on pixel-aligned RGB/NIR pairs (<key>_rgb.*, <key>_nir.*).
-                let rows = xstereo::validate::aligned_report(&model.nets, &model.cfg, model.device, &root, usize::MAX)?;
-                println!("| NIR from VIS of {} | L1 to the real NIR | SSIM |\n|---|---|---|", root.display());
-                for (m, l1, ssim) in &rows {
-                    println!("| {m} | {l1:.4} | {ssim:.4} |");
-                }
-                if let Some(j) = json {
-                    let v: Vec<_> =
-                        rows.iter().map(|r| serde_json::json!({"method": r.0, "l1": r.1, "ssim": r.2})).collect();
-                    std::fs::write(&j, serde_json::to_string_pretty(&v)?)
-                        .with_context(|| format!("cannot write {}", j.display()))?;
-                }
-                return Ok(());
-            }
-            let value = match parse_format(&format)? {
-                DataFormat::Pittsstereo => {
-                    let cols = (!collections.is_empty()).then_some(collections.as_slice());
-                    let src = data::pitts::PittsSource::open(&root, cols, true)?;
-                    let b = bar(src.entries.len() as u64);
-                    let r = eval::eval_pitts(&src, |p| model.disparity_pair(p), || b.inc(1))?;
-                    b.finish_and_clear();
-                    println!("{}", eval::material_markdown(&name, &r));
-                    serde_json::to_value(&r)?
-                }
-                DataFormat::Folder => {
-                    let src = data::folder::FolderSource::open(&root)?;
-                    let b = bar(src.entries.len() as u64);
-                    let r = eval::eval_dense(&src, |p| model.disparity_pair(p), || b.inc(1))?;
-                    b.finish_and_clear();
-                    println!("{}", eval::dense_markdown(&r));
-                    serde_json::to_value(&r)?
-                }
-                f => bail!("eval: format {f:?} is not supported (pittsstereo, folder or aligned)"),
-            };
-            if let Some(j) = json {
-                std::fs::write(&j, serde_json::to_string_pretty(&value)?)
-                    .with_context(|| format!("cannot write {}", j.display()))?;
-            }
-        }
-        Cmd::Ablate { cfg, overlays, rows, eval_data, eval_format, out, quiet } => {
-            ablate::ablate(&ablate::AblateOptions {
-                base: cfg.config.clone(),
-                overlays_dir: overlays,
-                sets: cfg.set.clone(),
-                rows,
-                eval_data,
-                eval_format: parse_format(&eval_format)?,
-                out: out.clone(),
-                device: dev()?,
-                seed: g.seed,
-                quiet,
-            })?;
-            println!(
-                "tables written to {} and {}",
-                out.join("ablation.md").display(),
-                out.join("ablation.csv").display()
-            );
-        }
-        Cmd::Simulate { what } => match what {
-            SimCmd::Render { input, out, model } => {
-                let m = match model {
-                    Some(p) => data::nir::NirModel::from_json(&p)?,
-                    None => data::nir::NirModel::default(),
-                };
-                let n = simulate::render(&input, &out, &m, |name| tracing::info!("rendered {name}"))?;
-                println!("{n} scenes rendered into {}", out.display());
-            }
-            SimCmd::Procedural { count, size, seed, right, out } => {
-                let (w, h) = parse_size(&size)?;
-                let b = bar(count as u64);
-                simulate::procedural(count, w, h, seed, right, &out, |_| b.inc(1))?;
-                b.finish();
-                println!("{count} procedural scenes ({w}x{h}, seed {seed}) written to {}", out.display());
-            }
-        },
-        Cmd::Summary { cfg, no_shapes } => {
-            let c = load_config(&cfg, &[])?;
-            print!("{}", summary::report(&c, !no_shapes));
-        }
-        Cmd::Bench { cfg, size, what, iters, warmup } => {
-            let mut extra = vec![];
-            if let Some(s) = &size {
-                let (w, h) = parse_size(s)?;
-                extra.extend([
-                    format!("data.width={w}"),
-                    format!("data.height={h}"),
-                    "data.crop_width=0".into(),
-                    "data.crop_height=0".into(),
-                ]);
-            }
-            let c = load_config(&cfg, &extra)?;
-            let d = dev()?;
-            // The layer benchmarks' size: --size, or the paper's 512x384.
-            let (w, h) = size.as_deref().map(parse_size).transpose()?.unwrap_or((512, 384));
-            let (w, h, n) = (w as i64, h as i64, c.train.batch as i64);
-            let v = match what.as_str() {
-                "train" => bench::bench_train(&c, d, g.seed, warmup, iters, threads)?,
-                "losses" => bench::bench_losses(d, n, w, h, iters, threads),
-                "convs" => bench::bench_convs(d, n, c.model.stn_width, w, h, iters, threads),
-                w => bail!("bench --what {w}: expected train, losses or convs"),
-            };
-            println!("{v}");
+        None => load_config(&a.cfg)?,
+    };
+    if let Some(d) = &a.data {
+        config.data.root = d.display().to_string();
+        if a.format.is_none() && config.data.format == DataFormat::Procedural {
+            config.data.format = DataFormat::Folder;
         }
     }
+    if let Some(f) = a.format {
+        config.data.format = f;
+    }
+    if a.skip_bad {
+        config.data.skip_bad = true;
+    }
+    config.validate()?;
+    Ok(config)
+}
+
+/// checkpoints/<preset>[-<overlay>...] (the paper's values: checkpoints/paper).
+fn default_run_dir(cfg: &ConfigArgs) -> PathBuf {
+    let stem = |p: &Path| p.file_stem().unwrap_or_default().to_string_lossy().to_string();
+    let mut name = cfg.config.as_deref().map(stem).unwrap_or_else(|| "paper".into());
+    for o in &cfg.overlay {
+        name.push('-');
+        name.push_str(&stem(o));
+    }
+    PathBuf::from("checkpoints").join(name)
+}
+
+fn train(g: &Global, a: TrainArgs) -> Result<()> {
+    let config = train_config(&a)?;
+    let run_dir = a.resume.clone().or(a.out.clone()).unwrap_or_else(|| default_run_dir(&a.cfg));
+    let ckpt = run::train(run::TrainOptions {
+        cfg: config,
+        run_dir,
+        resume: a.resume.is_some(),
+        overwrite: a.overwrite,
+        device: device_of(g)?,
+        seed: g.seed,
+        quiet: a.quiet,
+        max_steps: a.max_steps,
+        init: a.init,
+    })?;
+    println!("{}", ckpt.display());
+    Ok(())
+}
+
+fn infer_cmd(g: &Global, a: InferArgs) -> Result<()> {
+    let model = infer::Model::load(&a.checkpoint, device_of(g)?)?;
+    tracing::info!("checkpoint {}", model.checkpoint.display());
+    if let (Some(l), Some(r)) = (&a.left, &a.right) {
+        let out = a.output.context("infer LEFT RIGHT needs -o OUT.pfm")?;
+        let range = write_outputs(&model, l, r, &out, a.png.as_deref(), &a.extra)?;
+        println!(
+            "disparity written to {} (range {:.2} to {:.2} px){}",
+            out.display(),
+            range.0,
+            range.1,
+            a.png.map(|p| format!(", picture {}", p.display())).unwrap_or_default()
+        );
+        return Ok(());
+    }
+    if a.folder.is_none() && a.list.is_none() {
+        bail!("infer needs LEFT RIGHT -o OUT.pfm, or --folder ROOT / --list FILE with --out-dir DIR");
+    }
+    let out_dir = a.out_dir.context("--folder / --list need --out-dir")?;
+    let entries = match (&a.folder, &a.list) {
+        (Some(f), _) => data::folder::FolderSource::open(f)?.entries,
+        (_, Some(l)) => data::folder::FolderSource::open_list(l)?.entries,
+        _ => unreachable!("checked above"),
+    };
+    let b = bar(entries.len() as u64);
+    for e in &entries {
+        write_outputs(
+            &model,
+            &e.left,
+            &e.right,
+            &out_dir.join(format!("{}.pfm", e.name)),
+            Some(&out_dir.join(format!("{}.png", e.name))),
+            &a.extra.in_folder(&out_dir, &e.name),
+        )?;
+        b.inc(1);
+    }
+    b.finish();
+    println!("{} disparity maps written to {}", entries.len(), out_dir.display());
+    Ok(())
+}
+
+fn write_json(path: &Path, value: &serde_json::Value) -> Result<()> {
+    std::fs::write(path, serde_json::to_string_pretty(value)?)
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+fn eval_cmd(g: &Global, a: EvalArgs) -> Result<()> {
+    let model = infer::Model::load(&a.checkpoint, device_of(g)?)?;
+    let root = &a.data;
+    let value = match a.format {
+        EvalFormat::Aligned => {
+            // Translation quality on pixel-aligned RGB/NIR pairs (<key>_rgb.*, <key>_nir.*).
+            let rows = xstereo::validate::aligned_report(&model.nets, &model.cfg, model.device, root, usize::MAX)?;
+            println!("| NIR from VIS of {} | L1 to the real NIR | SSIM |\n|---|---|---|", root.display());
+            for (m, l1, ssim) in &rows {
+                println!("| {m} | {l1:.4} | {ssim:.4} |");
+            }
+            serde_json::Value::Array(
+                rows.iter().map(|r| serde_json::json!({"method": r.0, "l1": r.1, "ssim": r.2})).collect(),
+            )
+        }
+        EvalFormat::Pittsstereo => {
+            let cols = (!a.collections.is_empty()).then_some(a.collections.as_slice());
+            let src = data::pitts::PittsSource::open(root, cols, true)?;
+            let b = bar(src.entries.len() as u64);
+            let r = eval::eval_pitts(&src, |p| model.disparity_pair(p), || b.inc(1))?;
+            b.finish_and_clear();
+            println!("{}", eval::material_markdown(&model.checkpoint.display().to_string(), &r));
+            serde_json::to_value(&r)?
+        }
+        EvalFormat::Folder => {
+            let src = data::folder::FolderSource::open(root)?;
+            let b = bar(src.entries.len() as u64);
+            let r = eval::eval_dense(&src, |p| model.disparity_pair(p), || b.inc(1))?;
+            b.finish_and_clear();
+            println!("{}", eval::dense_markdown(&r));
+            serde_json::to_value(&r)?
+        }
+    };
+    if let Some(j) = &a.json {
+        write_json(j, &value)?;
+    }
+    Ok(())
+}
+
+fn ablate_cmd(g: &Global, a: AblateArgs) -> Result<()> {
+    ablate::ablate(&ablate::AblateOptions {
+        base: a.cfg.config.clone(),
+        overlays_dir: a.overlays,
+        sets: a.cfg.set.clone(),
+        rows: a.rows,
+        eval_data: a.eval_data,
+        eval_format: a.eval_format,
+        out: a.out.clone(),
+        device: device_of(g)?,
+        seed: g.seed,
+        quiet: a.quiet,
+    })?;
+    println!("tables written to {} and {}", a.out.join("ablation.md").display(), a.out.join("ablation.csv").display());
+    Ok(())
+}
+
+fn simulate_cmd(what: SimCmd) -> Result<()> {
+    match what {
+        SimCmd::Render { input, out, model } => {
+            let m = match model {
+                Some(p) => data::nir::NirModel::from_json(&p)?,
+                None => data::nir::NirModel::default(),
+            };
+            let n = simulate::render(&input, &out, &m, |name| tracing::info!("rendered {name}"))?;
+            println!("{n} scenes rendered into {}", out.display());
+        }
+        SimCmd::Procedural { count, size: (w, h), seed, right, out } => {
+            let b = bar(count as u64);
+            simulate::procedural(count, w, h, seed, right, &out, |_| b.inc(1))?;
+            b.finish();
+            println!("{count} procedural scenes ({w}x{h}, seed {seed}) written to {}", out.display());
+        }
+    }
+    Ok(())
+}
+
+fn bench_cmd(g: &Global, a: BenchArgs, threads: usize) -> Result<()> {
+    let mut c = load_config(&a.cfg)?;
+    if let Some((w, h)) = a.size {
+        (c.data.width, c.data.height, c.data.crop_width, c.data.crop_height) = (w as i64, h as i64, 0, 0);
+        c.validate()?;
+    }
+    let d = device_of(g)?;
+    // The layer benchmarks' size: --size, or the paper's 512x384.
+    let (w, h) = a.size.unwrap_or((512, 384));
+    let (w, h, n) = (w as i64, h as i64, c.train.batch as i64);
+    let v = match a.what {
+        BenchWhat::Train => bench::bench_train(&c, d, g.seed, a.warmup, a.iters, threads)?,
+        BenchWhat::Losses => bench::bench_losses(d, n, w, h, a.iters, threads),
+        BenchWhat::Convs => bench::bench_convs(d, n, c.model.stn_width, w, h, a.iters, threads),
+    };
+    println!("{v}");
     Ok(())
 }

@@ -5,7 +5,11 @@
 
 use crate::checkpoint;
 use crate::config::Config;
-use crate::data::{self, loader::Loader, Prepare};
+use crate::data::{
+    self,
+    loader::{Loader, LoaderOptions},
+    Prepare,
+};
 use crate::draw;
 use crate::io::Image;
 use crate::train::{budget, finest_pixels, to_unit, Trainer};
@@ -128,16 +132,8 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
         opts.device,
         run.display()
     );
-    let mut loader = Loader::new(
-        src.clone(),
-        Prepare::from_config(&cfg),
-        cfg.train.batch,
-        seed,
-        trainer.step,
-        cfg.data.workers,
-        cfg.data.prefetch,
-        cfg.data.skip_bad,
-    );
+    let mut loader =
+        Loader::new(src.clone(), Prepare::from_config(&cfg), LoaderOptions::from_config(&cfg, seed, trainer.step));
     let mut metrics = std::fs::OpenOptions::new()
         .create(true)
         .append(true)

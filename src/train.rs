@@ -150,19 +150,19 @@ impl Trainer {
         }
     }
 
+    /// The optimisers this config has, in step order (d, g, s, aux).
     fn optimisers(&mut self) -> Vec<&mut Adam> {
-        let mut v: Vec<&mut Adam> = vec![];
-        if let Some(o) = self.opt_d.as_mut() {
-            v.push(o);
-        }
-        if let Some(o) = self.opt_g.as_mut() {
-            v.push(o);
-        }
-        v.push(&mut self.opt_s);
-        if let Some(o) = self.opt_aux.as_mut() {
-            v.push(o);
-        }
-        v
+        [self.opt_d.as_mut(), self.opt_g.as_mut(), Some(&mut self.opt_s), self.opt_aux.as_mut()]
+            .into_iter()
+            .flatten()
+            .collect()
+    }
+
+    fn optimisers_ref(&self) -> Vec<&Adam> {
+        [self.opt_d.as_ref(), self.opt_g.as_ref(), Some(&self.opt_s), self.opt_aux.as_ref()]
+            .into_iter()
+            .flatten()
+            .collect()
     }
 
     fn lap(&self, t0: &mut Instant) -> f64 {
@@ -355,9 +355,7 @@ impl Trainer {
 
     pub fn state(&self, epoch: u64) -> TrainState {
         let mut steps = HashMap::new();
-        for o in
-            [self.opt_d.as_ref(), self.opt_g.as_ref(), Some(&self.opt_s), self.opt_aux.as_ref()].into_iter().flatten()
-        {
+        for o in self.optimisers_ref() {
             steps.insert(o.name.clone(), o.t);
         }
         TrainState {
@@ -368,7 +366,7 @@ impl Trainer {
             rng_state: self.rng.state,
             optim_steps: steps,
             xstereo_version: env!("CARGO_PKG_VERSION").to_string(),
-            libtorch: "2.11.0".to_string(),
+            libtorch: crate::device::LIBTORCH_VERSION.to_string(),
         }
     }
 
@@ -377,9 +375,7 @@ impl Trainer {
     pub fn save(&mut self, run: &Path, epoch: u64) -> Result<std::path::PathBuf> {
         read_back(&self.pending)?;
         let mut optim = vec![];
-        for o in
-            [self.opt_d.as_ref(), self.opt_g.as_ref(), Some(&self.opt_s), self.opt_aux.as_ref()].into_iter().flatten()
-        {
+        for o in self.optimisers_ref() {
             optim.extend(o.state());
         }
         let mut pool = vec![];

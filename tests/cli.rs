@@ -39,6 +39,17 @@ fn config_errors_name_the_key_without_a_panic() {
     assert!(!o.status.success());
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("lrr") && !e.contains("panicked"), "{e}");
+    // Flags are typed: a bad value is refused before anything runs, naming the accepted ones.
+    for (args, want) in [
+        (&["train", "--format", "zip", "--out", "/tmp/xstereo-cli-never"][..], "folder"),
+        (&["bench", "--what", "speed"][..], "losses"),
+        (&["eval", "--data", "/tmp", "--format", "kitti"][..], "aligned"),
+        (&["simulate", "procedural", "--size", "12", "--out", "/tmp/xstereo-cli-never"][..], "WxH"),
+    ] {
+        let o = xstereo(args);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && e.contains(want) && !e.contains("panicked"), "{args:?}: {e}");
+    }
     let o = xstereo(&["summary", "--config", "/nonexistent.toml"]);
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && e.contains("/nonexistent.toml"), "{e}");

@@ -8,7 +8,7 @@ use std::sync::atomic::AtomicUsize;
 use std::sync::Arc;
 use tch::{Kind, Tensor};
 use xstereo::data::folder::FolderSource;
-use xstereo::data::loader::{batch_indices, load_batch, Loader};
+use xstereo::data::loader::{batch_indices, load_batch, Loader, LoaderOptions};
 use xstereo::data::nir::NirModel;
 use xstereo::data::pitts::{read_keypoints, PittsSource};
 use xstereo::data::procedural::{scene, scene_views, ProceduralSource};
@@ -285,9 +285,10 @@ fn loader_order_is_reproducible_from_a_seed_and_resumes_mid_stream() {
     // The threaded loader yields the same batches, from any start.
     let src: Arc<dyn PairSource> = Arc::new(ProceduralSource::new(10, 1, 64, 64));
     let prep = Prepare { size: (64, 64), crop: None };
-    let mut full = Loader::new(src.clone(), prep, 3, 42, 0, 2, 2, false);
+    let o = LoaderOptions { batch: 3, seed: 42, start: 0, workers: 2, prefetch: 2, skip_bad: false };
+    let mut full = Loader::new(src.clone(), prep, o);
     let names: Vec<Vec<String>> = (0..5).map(|_| full.next_batch().unwrap().names).collect();
-    let mut resumed = Loader::new(src.clone(), prep, 3, 42, 3, 2, 2, false);
+    let mut resumed = Loader::new(src.clone(), prep, LoaderOptions { start: 3, ..o });
     assert_eq!(resumed.next_batch().unwrap().names, names[3]);
     assert_eq!(resumed.next_batch().unwrap().names, names[4]);
     let expect: Vec<String> = a[0].iter().map(|i| src.name(*i)).collect();

@@ -15,7 +15,6 @@ use std::time::{Duration, Instant};
 
 /// One batch as planar f32 data in [0, 1]: left VIS and right NIR, each [N, 3, H, W].
 pub struct HostBatch {
-    pub number: u64,
     pub n: usize,
     pub h: usize,
     pub w: usize,
@@ -61,7 +60,6 @@ pub fn load_batch(
 ) -> Result<HostBatch> {
     let (w, h) = prep.out_size();
     let mut hb = HostBatch {
-        number: b,
         n: batch,
         h,
         w,
@@ -103,18 +101,38 @@ pub struct Loader {
     pub waited: Duration,
 }
 
+/// What a loader loads and how: batch size, the order (seed, first batch number), its threads.
+#[derive(Debug, Clone, Copy)]
+pub struct LoaderOptions {
+    pub batch: usize,
+    pub seed: u64,
+    /// The first batch number (a resumed run's iteration).
+    pub start: u64,
+    pub workers: usize,
+    /// Batches loaded ahead, over all workers.
+    pub prefetch: usize,
+    /// Skip unreadable samples (counted) instead of failing.
+    pub skip_bad: bool,
+}
+
+impl LoaderOptions {
+    /// The config's batch size and data threads, for `seed` from batch `start`.
+    pub fn from_config(cfg: &crate::config::Config, seed: u64, start: u64) -> Self {
+        let d = &cfg.data;
+        LoaderOptions {
+            batch: cfg.train.batch,
+            seed,
+            start,
+            workers: d.workers,
+            prefetch: d.prefetch,
+            skip_bad: d.skip_bad,
+        }
+    }
+}
+
 impl Loader {
-    #[allow(clippy::too_many_arguments)]
-    pub fn new(
-        src: Arc<dyn PairSource>,
-        prep: Prepare,
-        batch: usize,
-        seed: u64,
-        start: u64,
-        workers: usize,
-        prefetch: usize,
-        skip_bad: bool,
-    ) -> Self {
+    pub fn new(src: Arc<dyn PairSource>, prep: Prepare, o: LoaderOptions) -> Self {
+        let LoaderOptions { batch, seed, start, workers, prefetch, skip_bad } = o;
         let skipped = Arc::new(AtomicUsize::new(0));
         let workers = workers.max(1);
         let mut receivers = Vec::new();
