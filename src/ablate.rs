@@ -71,10 +71,10 @@ pub fn ablate(o: &AblateOptions) -> Result<Vec<RowResult>> {
             init: None,
         })?;
         // The best checkpoint by validation where the config validates, else the last.
-        let best = run_dir.join(crate::run::BEST_DIR);
-        let model = Model::load(if best.exists() { &best } else { &ckpt }, o.device)?;
+        let dir = crate::checkpoint::RunDir::new(&run_dir);
+        let model = Model::load(&dir.best_or_newest().unwrap_or(ckpt), o.device)?;
         let values = evaluate(&model, &o.eval_data, o.eval_format)?;
-        std::fs::write(run_dir.join("eval.json"), serde_json::to_string_pretty(&values)?)?;
+        std::fs::write(dir.eval_record(), serde_json::to_string_pretty(&values)?)?;
         results.push(RowResult { name: name.into(), label: label.into(), values });
     }
     if o.eval_format == DataFormat::Folder {

@@ -1,5 +1,8 @@
-//! Checkpoints: the only code that knows their file names. A checkpoint is a folder
-//! `<run>/checkpoints/step-<N>/` holding one `.safetensors` per network group (stn, disc, smn), the
+//! Run folders and checkpoints: the only code that knows their file names.
+//!
+//! A run folder (`RunDir`) holds the resolved `config.toml`, `metrics.jsonl`, `loss_curves.png`,
+//! `samples/step-<N>.png`, `checkpoints/step-<N>/` and `best/` (a copy of the checkpoint with the best
+//! validation score, with `val.json`). A checkpoint is a folder holding one `.safetensors` per network group (stn, disc, smn), the
 //! optimisers' moments and the history pools (`optim.safetensors`, `pool.safetensors`), the resolved
 //! config (`config.toml`) and `state.json` (step, epoch, seed, data order position, RNG state,
 //! optimiser step counts, versions). It is written under a temporary name and renamed into place, so a
@@ -30,6 +33,111 @@ pub struct TrainState {
     pub optim_steps: HashMap<String, u64>,
     pub xstereo_version: String,
     pub libtorch: String,
+}
+
+/// The best checkpoint's folder in a run folder, and its validation values beside its files.
+pub const BEST_DIR: &str = "best";
+pub const BEST_FILE: &str = "val.json";
+pub const METRICS_FILE: &str = "metrics.jsonl";
+
+/// A run folder: every path in it, its checkpoints (newest, best) and their bookkeeping.
+#[derive(Debug, Clone)]
+pub struct RunDir {
+    pub root: PathBuf,
+}
+
+impl RunDir {
+    pub fn new(root: &Path) -> RunDir {
+        RunDir { root: root.to_path_buf() }
+    }
+
+    pub fn config(&self) -> PathBuf {
+        self.root.join(CONFIG_FILE)
+    }
+
+    pub fn metrics(&self) -> PathBuf {
+        self.root.join(METRICS_FILE)
+    }
+
+    /// `ablate`'s evaluation of the run's chosen checkpoint.
+    pub fn eval_record(&self) -> PathBuf {
+        self.root.join("eval.json")
+    }
+
+    pub fn curves(&self) -> PathBuf {
+        self.root.join("loss_curves.png")
+    }
+
+    /// The sample grid of iteration `step`.
+    pub fn sample(&self, step: u64) -> PathBuf {
+        self.root.join("samples").join(format!("step-{step:08}.png"))
+    }
+
+    /// The checkpoint folder of iteration `step`.
+    pub fn step_dir(&self, step: u64) -> PathBuf {
+        step_dir(&self.root, step)
+    }
+
+    /// Finished checkpoints, oldest first.
+    pub fn checkpoints(&self) -> Vec<(u64, PathBuf)> {
+        list(&self.root)
+    }
+
+    pub fn newest(&self) -> Option<PathBuf> {
+        self.checkpoints().pop().map(|c| c.1)
+    }
+
+    /// The best checkpoint's folder (it may not exist yet).
+    pub fn best(&self) -> PathBuf {
+        self.root.join(BEST_DIR)
+    }
+
+    /// The best checkpoint where there is one, else the newest.
+    pub fn best_or_newest(&self) -> Option<PathBuf> {
+        let best = self.best();
+        if best.join(STATE_FILE).exists() {
+            Some(best)
+        } else {
+            self.newest()
+        }
+    }
+
+    /// The best validation score recorded, if any.
+    pub fn best_score(&self) -> Option<f64> {
+        let text = std::fs::read_to_string(self.best().join(BEST_FILE)).ok()?;
+        serde_json::from_str::<serde_json::Value>(&text).ok()?["score"].as_f64()
+    }
+
+    /// Copies checkpoint `ckpt` to `best/` with its validation record `values` (written beside it
+    /// under a temporary name, then renamed into place: a cut-off copy never replaces the previous best).
+    pub fn save_best(&self, ckpt: &Path, values: &serde_json::Value) -> Result<()> {
+        let tmp = self.root.join(format!(".tmp-best-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir_all(&tmp)?;
+        for e in std::fs::read_dir(ckpt)? {
+            let e = e?;
+            std::fs::copy(e.path(), tmp.join(e.file_name()))
+                .with_context(|| format!("copying {} to the best checkpoint", e.path().display()))?;
+        }
+        std::fs::write(tmp.join(BEST_FILE), serde_json::to_string_pretty(values)?)?;
+        let dst = self.best();
+        let old = self.root.join(format!(".old-best-{}", std::process::id()));
+        if dst.exists() {
+            std::fs::rename(&dst, &old)?;
+        }
+        std::fs::rename(&tmp, &dst)
+            .with_context(|| format!("cannot move the best checkpoint into {}", dst.display()))?;
+        let _ = std::fs::remove_dir_all(&old);
+        Ok(())
+    }
+
+    /// Removes what a run wrote (checkpoints, best, metrics, samples) for `--overwrite`; keeps the rest.
+    pub fn clear(&self) {
+        let _ = std::fs::remove_dir_all(self.root.join("checkpoints"));
+        let _ = std::fs::remove_dir_all(self.best());
+        let _ = std::fs::remove_file(self.metrics());
+        let _ = std::fs::remove_dir_all(self.root.join("samples"));
+    }
 }
 
 pub fn group_file(group: &str) -> String {

@@ -465,7 +465,7 @@ fn device_of(g: &Global) -> Result<tch::Device> {
 fn train_config(a: &TrainArgs) -> Result<Config> {
     let mut config = match &a.resume {
         Some(r) => {
-            let base = a.cfg.config.clone().unwrap_or_else(|| r.join("config.toml"));
+            let base = a.cfg.config.clone().unwrap_or_else(|| xstereo::checkpoint::RunDir::new(r).config());
             if !base.exists() {
                 bail!("--resume {}: no config.toml in that folder (is it a run folder?)", r.display());
             }

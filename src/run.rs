@@ -3,7 +3,7 @@
 //! disparity, as the paper's Fig. 5), a loss-curve plot, periodic atomic checkpoints, resume, and a clean
 //! stop on Ctrl-C or SIGTERM (finish the step, write a checkpoint, exit).
 
-use crate::checkpoint;
+use crate::checkpoint::{self, RunDir};
 use crate::config::Config;
 use crate::data::{
     self,
@@ -57,16 +57,13 @@ pub struct TrainOptions {
     pub init: Option<PathBuf>,
 }
 
-pub const METRICS_FILE: &str = "metrics.jsonl";
-/// The checkpoint with the best validation score so far (a copy of that step's checkpoint).
-pub const BEST_DIR: &str = "best";
-/// Beside the best checkpoint's files: its step and validation values.
-pub const BEST_FILE: &str = "val.json";
+pub use crate::checkpoint::{BEST_DIR, BEST_FILE, METRICS_FILE};
 
 /// Trains; returns the folder of the last checkpoint written.
 pub fn train(opts: TrainOptions) -> Result<PathBuf> {
     let run = &opts.run_dir;
-    let existing = checkpoint::list(run);
+    let dir = RunDir::new(run);
+    let existing = dir.checkpoints();
     let cfg = opts.cfg.clone();
     let mut seed = opts.seed;
     let resume_from = if opts.resume {
@@ -87,16 +84,12 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
             );
         }
         if opts.overwrite && run.exists() {
-            let _ = std::fs::remove_dir_all(run.join("checkpoints"));
-            let _ = std::fs::remove_dir_all(run.join(BEST_DIR));
-            let _ = std::fs::remove_file(run.join(METRICS_FILE));
-            let _ = std::fs::remove_dir_all(run.join("samples"));
+            dir.clear();
         }
         None
     };
     std::fs::create_dir_all(run).with_context(|| format!("cannot create run folder {}", run.display()))?;
-    std::fs::write(run.join("config.toml"), cfg.to_toml())
-        .with_context(|| format!("cannot write {}", run.join("config.toml").display()))?;
+    std::fs::write(dir.config(), cfg.to_toml()).with_context(|| format!("cannot write {}", dir.config().display()))?;
 
     let src = data::open_source(&cfg)?;
     let validator = Validator::open(&cfg)?;
@@ -112,7 +105,7 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
             .with_context(|| format!("--init {}: its networks do not fit this config", ckpt.display()))?;
         tracing::info!("initialised the networks from {} (fresh optimisers and schedule)", ckpt.display());
     }
-    let mut best = read_best(run);
+    let mut best = dir.best_score();
     let (total, warmup) = budget(&cfg, src.len());
     let per_epoch = data::loader::batches_per_epoch(src.len(), cfg.train.batch);
     if trainer.step >= total {
@@ -137,8 +130,8 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
     let mut metrics = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
-        .open(run.join(METRICS_FILE))
-        .with_context(|| format!("cannot open {}", run.join(METRICS_FILE).display()))?;
+        .open(dir.metrics())
+        .with_context(|| format!("cannot open {}", dir.metrics().display()))?;
     if let (Some(v), true) = (&validator, trainer.step == 0) {
         writeln!(metrics, "{}", tagged_record(0, "reference", &v.references))?;
         tracing::info!("validation references: {}", short_values(&v.references));
@@ -212,7 +205,7 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
             window_wait = loader.waited;
         }
         if cfg.train.sample_every > 0 && (done.is_multiple_of(cfg.train.sample_every) || done == total) {
-            let path = run.join("samples").join(format!("step-{done:08}.png"));
+            let path = dir.sample(done);
             sample_grid(&trainer, &a, &b).and_then(|c| c.save(&path)).context("writing sample grid")?;
         }
         let stopping = stop.load(Ordering::SeqCst);
@@ -236,7 +229,9 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
                     if !saved {
                         last_ckpt = Some(trainer.save(run, done / per_epoch)?);
                     }
-                    save_best(run, last_ckpt.as_ref().unwrap(), done, &values)?;
+                    let mut rec = tagged_record(done, "val", &values);
+                    rec["score"] = serde_json::json!(score);
+                    dir.save_best(last_ckpt.as_ref().unwrap(), &rec)?;
                     best = Some(score);
                 }
             }
@@ -252,7 +247,7 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
     if skipped > 0 {
         tracing::warn!("skipped {skipped} unreadable samples (--skip-bad)");
     }
-    if last_ckpt.is_none() || last_ckpt.as_ref().is_some_and(|p| !p.ends_with(format!("step-{:08}", trainer.step))) {
+    if last_ckpt.as_ref() != Some(&dir.step_dir(trainer.step)) {
         last_ckpt = Some(trainer.save(run, trainer.step / per_epoch)?);
     }
     if let Err(e) = plot_metrics(run) {
@@ -283,40 +278,6 @@ fn short_values(values: &[(String, f64)]) -> String {
         .map(|(k, v)| format!("{} {v:.3}", k.trim_start_matches("val_")))
         .collect::<Vec<_>>()
         .join(" ")
-}
-
-/// The best validation score recorded in the run folder, if any.
-fn read_best(run: &Path) -> Option<f64> {
-    let text = std::fs::read_to_string(run.join(BEST_DIR).join(BEST_FILE)).ok()?;
-    serde_json::from_str::<serde_json::Value>(&text).ok()?["score"].as_f64()
-}
-
-/// Copies checkpoint `ckpt` to `<run>/best` (written beside it under a temporary name, then renamed
-/// into place, so a cut-off copy never replaces the previous best) with its validation values.
-fn save_best(run: &Path, ckpt: &Path, step: u64, values: &[(String, f64)]) -> Result<()> {
-    let tmp = run.join(format!(".tmp-best-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp)?;
-    for e in std::fs::read_dir(ckpt)? {
-        let e = e?;
-        std::fs::copy(e.path(), tmp.join(e.file_name()))
-            .with_context(|| format!("copying {} to the best checkpoint", e.path().display()))?;
-    }
-    let mut rec = serde_json::Map::new();
-    rec.insert("step".into(), step.into());
-    rec.insert("score".into(), serde_json::json!(Validator::score(values)));
-    for (k, x) in values {
-        rec.insert(k.clone(), serde_json::json!(x));
-    }
-    std::fs::write(tmp.join(BEST_FILE), serde_json::to_string_pretty(&serde_json::Value::Object(rec))?)?;
-    let dst = run.join(BEST_DIR);
-    let old = run.join(format!(".old-best-{}", std::process::id()));
-    if dst.exists() {
-        std::fs::rename(&dst, &old)?;
-    }
-    std::fs::rename(&tmp, &dst).with_context(|| format!("cannot move the best checkpoint into {}", dst.display()))?;
-    let _ = std::fs::remove_dir_all(&old);
-    Ok(())
 }
 
 /// Up to 4 rows of: left VIS, fake NIR, right NIR, fake VIS, left disparity (colour, shared range).
@@ -363,7 +324,8 @@ pub fn sample_grid(trainer: &Trainer, a: &Tensor, b: &Tensor) -> Result<draw::Ca
 
 /// Draws `loss_curves.png` from the run's `metrics.jsonl`.
 pub fn plot_metrics(run: &Path) -> Result<PathBuf> {
-    let text = std::fs::read_to_string(run.join(METRICS_FILE))?;
+    let dir = RunDir::new(run);
+    let text = std::fs::read_to_string(dir.metrics())?;
     let mut names: Vec<String> = vec![];
     let mut warmup_end = None;
     let mut refs: std::collections::BTreeMap<String, Vec<(String, f64)>> = Default::default();
@@ -413,7 +375,7 @@ pub fn plot_metrics(run: &Path) -> Result<PathBuf> {
     }
     let list: Vec<(String, Vec<(f64, f64)>)> =
         names.iter().map(|n| (n.clone(), series.remove(n).unwrap_or_default())).collect();
-    let path = run.join("loss_curves.png");
+    let path = dir.curves();
     draw::plot_curves(&list, warmup_end, &refs).save(&path)?;
     Ok(path)
 }
