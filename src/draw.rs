@@ -138,16 +138,10 @@ fn glyph(c: char) -> u16 {
     rows.iter().fold(0u16, |acc, r| (acc << 3) | *r as u16)
 }
 
-/// The turbo colour map (Mikhailov 2019, polynomial approximation), t in [0, 1].
+/// The turbo colour map (Mikhailov 2019; the `colorous` crate's table), t in [0, 1].
 pub fn turbo(t: f32) -> [f32; 3] {
-    let t = t.clamp(0.0, 1.0) as f64;
-    let poly =
-        |c: [f64; 6]| (c[0] + t * (c[1] + t * (c[2] + t * (c[3] + t * (c[4] + t * c[5]))))).clamp(0.0, 1.0) as f32;
-    [
-        poly([0.13572138, 4.61539260, -42.66032258, 132.13108234, -152.94239396, 59.28637943]),
-        poly([0.09140261, 2.19418839, 4.84296658, -14.18503333, 4.27729857, 2.82956604]),
-        poly([0.10667330, 12.64194608, -60.58204836, 110.36276771, -89.90310912, 27.34824973]),
-    ]
+    let c = colorous::TURBO.eval_continuous(t.clamp(0.0, 1.0) as f64);
+    [c.r, c.g, c.b].map(|v| v as f32 / 255.0)
 }
 
 /// The range a disparity map is shown in: (min, max) of its finite values, or (0, 1) if none.

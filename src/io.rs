@@ -1,6 +1,12 @@
 //! File formats: PFM disparity maps (the standard format: `Pf`/`PF` header, negative scale =
 //! little-endian, rows stored bottom to top), images to and from planar f32 buffers in [0, 1]
 //! (8- and 16-bit PNG and JPEG, grey or colour), and tensors to PNG. Every error names the file.
+//!
+//! The resampler is ours on purpose: shrinking is the exact area average of each output pixel's
+//! footprint (PIL's BOX), the one filter under which a disparity of d input pixels becomes exactly
+//! d * W_out / W_in output pixels everywhere, tested against a brute-force area integral. The crates'
+//! filters (`image`'s, `fast_image_resize`'s triangle/Lanczos, libtorch's antialiased bilinear) are
+//! wider kernels that blur across depth edges; none is the exact box over fractional footprints.
 
 use anyhow::{bail, Context, Result};
 use std::io::Write;
