@@ -4,9 +4,11 @@
 //!
 //! The resampler is ours on purpose: shrinking is the exact area average of each output pixel's
 //! footprint (PIL's BOX), the one filter under which a disparity of d input pixels becomes exactly
-//! d * W_out / W_in output pixels everywhere, tested against a brute-force area integral. The crates'
-//! filters (`image`'s, `fast_image_resize`'s triangle/Lanczos, libtorch's antialiased bilinear) are
-//! wider kernels that blur across depth edges; none is the exact box over fractional footprints.
+//! d * W_out / W_in output pixels everywhere, tested against a brute-force area integral. `image`'s
+//! filters and libtorch's antialiased bilinear are wider kernels that blur across depth edges;
+//! `fast_image_resize`'s Box follows Pillow and should give the same weights, but works on interleaved
+//! 8/16-bit or f32 pixel buffers, so it would cost a conversion of our planar f32 images both ways and a
+//! dependency for about 40 tested lines.
 
 use anyhow::{bail, Context, Result};
 use std::io::Write;
