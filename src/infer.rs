@@ -105,7 +105,7 @@ fn network_input(img: &Image, cfg: &Config, device: Device) -> Tensor {
 /// The fake NIR G_B(F(I)) of a VIS image, at the image's size, in [0, 1] (one channel), run at the
 /// networks' input size: what the translation score compares against the real NIR.
 pub fn fake_nir(nets: &Networks, cfg: &Config, device: Device, vis: &Image) -> Result<Option<Image>> {
-    let Some(stn) = nets.stn.as_ref() else {
+    let Some(stn) = nets.stn() else {
         return Ok(None);
     };
     let a = network_input(vis, cfg, device);

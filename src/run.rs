@@ -286,7 +286,7 @@ pub fn sample_grid(trainer: &Trainer, a: &Tensor, b: &Tensor) -> Result<draw::Ca
     let (a, b) = (a.narrow(0, 0, n), b.narrow(0, 0, n));
     let (h, w) = (a.size()[2], a.size()[3]);
     let (fake_b, fake_a, disp) = tch::no_grad(|| {
-        let (fb, fa) = match trainer.nets.stn.as_ref() {
+        let (fb, fa) = match trainer.nets.stn() {
             Some(stn) => (Some(stn.to_b(&a)), Some(stn.to_a(&b))),
             None => (None, None),
         };

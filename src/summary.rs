@@ -13,7 +13,7 @@ pub struct Counts {
 
 pub fn counts(nets: &Networks) -> Counts {
     let mut rows = vec![];
-    if let Some(stn) = &nets.stn {
+    if let Some(stn) = nets.stn() {
         let names: &[&str] = if stn.is_fcycle() { &["f", "g_a", "g_b"] } else { &["g_ab", "g_ba"] };
         for n in names {
             rows.push((n.to_string(), count_params(&nets.stn_vs, n)));
@@ -46,14 +46,16 @@ pub fn report(cfg: &Config, shapes: bool) -> String {
     if shapes {
         tch::no_grad(|| {
             let x = Tensor::zeros([1, 3, h, w], (Kind::Float, Device::Cpu));
-            if let Some(stn) = &nets.stn {
+            if let Some(stn) = nets.stn() {
                 let _ = writeln!(s, "STN A->B output {:?}", stn.to_b(&x).size());
-                if let Some(d) = &nets.d_a {
-                    let _ = writeln!(s, "D output (patch scores) {:?}", d.forward(&x).size());
+                if let Some(g) = &nets.gan {
+                    let _ = writeln!(s, "D output (patch scores) {:?}", g.d_a.forward(&x).size());
                 }
             }
-            let c_in = if cfg.model.smn_input == crate::config::SmnInput::Concat { 6 } else { 3 };
-            let half = Tensor::zeros([1, c_in, h, w], (Kind::Float, Device::Cpu));
+            let half = Tensor::zeros(
+                [1, crate::models::smn_channels(cfg.model.smn_input) / 2, h, w],
+                (Kind::Float, Device::Cpu),
+            );
             let d = nets.smn.forward(&DispNet::prepare_input(&half, &half));
             for (i, t) in d.scales.iter().enumerate() {
                 let _ = writeln!(s, "SMN scale {i} (1/{}) {:?}", 2 << i, t.size());

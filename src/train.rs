@@ -19,7 +19,7 @@ use crate::checkpoint::{self, TrainState};
 use crate::config::{Config, SmnInput, Supervision, Translator};
 use crate::losses::{self, SmnWeights};
 use crate::models::translator::GanOutputs;
-use crate::models::{DispNet, Disparities, Networks};
+use crate::models::{Disparities, Networks};
 use crate::pool::ImagePool;
 use crate::rng::Rng;
 use anyhow::{bail, Result};
@@ -53,16 +53,23 @@ pub struct SmnPass {
     pub fake_vis_r: Option<Tensor>,
 }
 
+/// A translator's share of training: the optimisers of steps 1 (D), 2 (G) and 4 (aux, where the
+/// auxiliary loss is on) and the two history pools of fakes.
+pub struct GanTraining {
+    pub opt_d: Adam,
+    pub opt_g: Adam,
+    pub opt_aux: Option<Adam>,
+    pub pool_a: ImagePool,
+    pub pool_b: ImagePool,
+}
+
 pub struct Trainer {
     pub cfg: Config,
     pub device: Device,
     pub nets: Networks,
-    pub opt_d: Option<Adam>,
-    pub opt_g: Option<Adam>,
+    /// Steps 1, 2 and 4's optimisers and the history pools (None without a translator).
+    pub gan: Option<GanTraining>,
     pub opt_s: Adam,
-    pub opt_aux: Option<Adam>,
-    pub pool_a: ImagePool,
-    pub pool_b: ImagePool,
     pub rng: Rng,
     pub seed: u64,
     /// Iterations done.
@@ -126,22 +133,21 @@ impl Trainer {
         let nets = Networks::new(cfg, device);
         let t = &cfg.train;
         let gan = (t.gan_beta1, t.gan_beta2);
-        let has_stn = nets.stn.is_some();
-        let opt_d = has_stn.then(|| Adam::new("d", &nets.disc_vs, t.lr, gan, t.adam_eps));
-        let opt_g = has_stn.then(|| Adam::new("g", &nets.stn_vs, t.lr, gan, t.adam_eps));
-        let opt_aux = (has_stn && cfg.loss.aux).then(|| Adam::new("aux", &nets.stn_vs, t.lr, gan, t.adam_eps));
+        let gan_training = nets.gan.as_ref().map(|_| GanTraining {
+            opt_d: Adam::new("d", &nets.disc_vs, t.lr, gan, t.adam_eps),
+            opt_g: Adam::new("g", &nets.stn_vs, t.lr, gan, t.adam_eps),
+            opt_aux: cfg.loss.aux.then(|| Adam::new("aux", &nets.stn_vs, t.lr, gan, t.adam_eps)),
+            pool_a: ImagePool::new(cfg.loss.pool_size),
+            pool_b: ImagePool::new(cfg.loss.pool_size),
+        });
         let smn_lr = if t.smn_lr > 0.0 { t.smn_lr } else { t.lr };
         let opt_s = Adam::new("s", &nets.smn_vs, smn_lr, (t.smn_beta1, t.smn_beta2), t.adam_eps);
         Trainer {
             cfg: cfg.clone(),
             device,
             nets,
-            opt_d,
-            opt_g,
+            gan: gan_training,
             opt_s,
-            opt_aux,
-            pool_a: ImagePool::new(cfg.loss.pool_size),
-            pool_b: ImagePool::new(cfg.loss.pool_size),
             rng: Rng::derive(seed, &[0x7A1A]),
             seed,
             step: 0,
@@ -152,17 +158,25 @@ impl Trainer {
 
     /// The optimisers this config has, in step order (d, g, s, aux).
     fn optimisers(&mut self) -> Vec<&mut Adam> {
-        [self.opt_d.as_mut(), self.opt_g.as_mut(), Some(&mut self.opt_s), self.opt_aux.as_mut()]
-            .into_iter()
-            .flatten()
-            .collect()
+        let (mut v, mut aux): (Vec<&mut Adam>, Vec<&mut Adam>) = (vec![], vec![]);
+        if let Some(g) = self.gan.as_mut() {
+            v.extend([&mut g.opt_d, &mut g.opt_g]);
+            aux.extend(g.opt_aux.as_mut());
+        }
+        v.push(&mut self.opt_s);
+        v.extend(aux);
+        v
     }
 
     fn optimisers_ref(&self) -> Vec<&Adam> {
-        [self.opt_d.as_ref(), self.opt_g.as_ref(), Some(&self.opt_s), self.opt_aux.as_ref()]
-            .into_iter()
-            .flatten()
-            .collect()
+        let g = self.gan.as_ref();
+        let (d, gen, aux) = (g.map(|g| &g.opt_d), g.map(|g| &g.opt_g), g.and_then(|g| g.opt_aux.as_ref()));
+        [d, gen, Some(&self.opt_s), aux].into_iter().flatten().collect()
+    }
+
+    /// Whether step 4 runs.
+    fn has_aux(&self) -> bool {
+        self.gan.as_ref().is_some_and(|g| g.opt_aux.is_some())
     }
 
     fn lap(&self, t0: &mut Instant) -> f64 {
@@ -177,7 +191,7 @@ impl Trainer {
     }
 
     /// The SMN's input for left VIS `a` and right NIR `b` (both [-1, 1], 3 channels), given the
-    /// STN's translations (detached here: no gradient flows from the SMN into the STN).
+    /// STN's translations (detached there: no gradient flows from the SMN into the STN).
     pub fn smn_input(
         &self,
         a: &Tensor,
@@ -185,21 +199,16 @@ impl Trainer {
         fake_nir_l: Option<&Tensor>,
         fake_vis_r: Option<&Tensor>,
     ) -> Tensor {
-        match self.cfg.model.smn_input {
-            SmnInput::Ori => DispNet::prepare_input(a, b),
-            SmnInput::Concat => {
-                let (fb, fa) = (
-                    fake_nir_l.expect("concat needs the STN").detach(),
-                    fake_vis_r.expect("concat needs the STN").detach(),
-                );
-                DispNet::prepare_input(&Tensor::cat(&[a, &fb], 1), &Tensor::cat(&[&fa, b], 1))
-            }
-        }
+        let translations = match self.cfg.model.smn_input {
+            SmnInput::Ori => None,
+            SmnInput::Concat => fake_nir_l.zip(fake_vis_r),
+        };
+        crate::models::smn_input_of(a, b, translations)
     }
 
     /// Whether the SMN part of this config needs the STN's translations.
     fn needs_translations(&self) -> bool {
-        self.nets.stn.is_some()
+        self.nets.gan.is_some()
             && (self.cfg.model.smn_input == SmnInput::Concat
                 || self.cfg.loss.supervision != Supervision::Cross
                 || self.cfg.loss.aux)
@@ -221,7 +230,7 @@ impl Trainer {
         if gan.is_none() || !warmup {
             let smn = self.step_smn(a, b, &mut rep)?;
             rep.step_s[2] = self.lap(&mut t0);
-            if self.opt_aux.is_some() {
+            if self.has_aux() {
                 self.step_aux(a, b, &smn, &mut rep)?;
                 rep.step_s[3] = self.lap(&mut t0);
             }
@@ -242,7 +251,7 @@ impl Trainer {
 
     /// The STN's forward pass for the GAN steps, on randomly flipped inputs (None without an STN).
     pub fn gan_forward(&mut self, a: &Tensor, b: &Tensor) -> Option<GanPass> {
-        let stn = self.nets.stn.as_ref()?;
+        let stn = self.nets.stn()?;
         let p = self.cfg.train.flip_prob;
         let a_in = random_flip(a, p, &mut self.rng);
         let b_in = random_flip(b, p, &mut self.rng);
@@ -252,10 +261,12 @@ impl Trainer {
 
     /// Step 1: D_A, D_B on L_D, the fakes detached and drawn through the history pools.
     pub fn step_discriminators(&mut self, pass: &GanPass, rep: &mut StepReport) -> Result<()> {
-        let (d_a, d_b) = (self.nets.d_a.as_ref().unwrap(), self.nets.d_b.as_ref().unwrap());
-        let opt = self.opt_d.as_mut().unwrap();
-        let pooled_a = self.pool_a.query(&pass.out.fake_a.detach(), &mut self.rng);
-        let pooled_b = self.pool_b.query(&pass.out.fake_b.detach(), &mut self.rng);
+        let (Some(nets), Some(t)) = (self.nets.gan.as_ref(), self.gan.as_mut()) else {
+            bail!("step 1 needs a translator and its discriminators")
+        };
+        let (d_a, d_b) = (&nets.d_a, &nets.d_b);
+        let pooled_a = t.pool_a.query(&pass.out.fake_a.detach(), &mut self.rng);
+        let pooled_b = t.pool_b.query(&pass.out.fake_b.detach(), &mut self.rng);
         // Real and fake through each discriminator in one batch (instance norm is per image).
         let n = pass.a_in.size()[0];
         let scores = |d: &crate::models::PatchGan, real: &Tensor, fake: &Tensor| {
@@ -265,7 +276,7 @@ impl Trainer {
         let loss_d_a = scores(d_a, &pass.a_in, &pooled_a);
         let loss_d_b = scores(d_b, &pass.b_in, &pooled_b);
         let loss = (loss_d_a + loss_d_b) * self.cfg.loss.lambda_d;
-        let v = descend(opt, &loss);
+        let v = descend(&mut t.opt_d, &loss);
         rep.losses.push(("d", v));
         Ok(())
     }
@@ -273,10 +284,13 @@ impl Trainer {
     /// Step 2: F, G_A, G_B on L_G = lambda_c L_cyc + lambda_r L_rec + lambda_a L_adv, D frozen.
     pub fn step_translators(&mut self, pass: &GanPass, rep: &mut StepReport) -> Result<()> {
         let l = &self.cfg.loss;
-        let (d_a, d_b) = (self.nets.d_a.as_ref().unwrap(), self.nets.d_b.as_ref().unwrap());
+        let (Some(nets), Some(t)) = (self.nets.gan.as_ref(), self.gan.as_mut()) else {
+            bail!("step 2 needs a translator and its discriminators")
+        };
+        let (d_a, d_b) = (&nets.d_a, &nets.d_b);
         let out = &pass.out;
         self.nets.disc_vs.freeze();
-        let opt = self.opt_g.as_mut().unwrap();
+        let opt = &mut t.opt_g;
         let adv = losses::lsgan_g(&d_a.forward(&out.fake_a)) + losses::lsgan_g(&d_b.forward(&out.fake_b));
         let cyc = losses::l1(&out.cyc_a, &pass.a_in) + losses::l1(&out.cyc_b, &pass.b_in);
         let mut loss = &adv * l.lambda_a + &cyc * l.lambda_c;
@@ -294,9 +308,9 @@ impl Trainer {
     /// Step 3: the SMN on L_SMN, its inputs and supervision the STN's translations of the unflipped
     /// views, detached (no gradient reaches the STN).
     pub fn step_smn(&mut self, a: &Tensor, b: &Tensor, rep: &mut StepReport) -> Result<SmnPass> {
-        let aux = self.opt_aux.is_some();
-        let (fake_nir_l, fake_vis_r) = if self.needs_translations() {
-            let stn = self.nets.stn.as_ref().unwrap();
+        let aux = self.has_aux();
+        let stn = self.nets.stn().filter(|_| self.needs_translations());
+        let (fake_nir_l, fake_vis_r) = if let Some(stn) = stn {
             // With the auxiliary loss on, keep the graph: step 4 trains the STN through these outputs
             // (its weights do not change in step 3). Otherwise no graph is built.
             let run = || stn.translate_both(a, b);
@@ -307,7 +321,7 @@ impl Trainer {
         };
         let x = self.smn_input(a, b, fake_nir_l.as_ref(), fake_vis_r.as_ref());
         let disp = self.nets.smn.forward(&x);
-        let (sup_l, sup_r) = self.supervision(a, b, fake_nir_l.as_ref(), fake_vis_r.as_ref());
+        let (sup_l, sup_r) = self.supervision(a, b, fake_nir_l.as_ref(), fake_vis_r.as_ref())?;
         let sl = losses::smn_loss(&disp, &sup_l, &sup_r, &SmnWeights::from(&self.cfg.loss));
         let v = descend(&mut self.opt_s, &sl.total);
         rep.losses.extend([
@@ -328,7 +342,9 @@ impl Trainer {
         let px = |d: Tensor| d.detach().upsample_bilinear2d([h, w], false, None, None) * w as f64;
         let (d_l, d_r) = (px(smn.disp.left(0)), px(smn.disp.right(0)));
         let alpha = self.cfg.loss.alpha_aux * aux_ramp(self.opt_s.t, self.cfg.loss.aux_ramp);
-        let opt = self.opt_aux.as_mut().unwrap();
+        let Some(opt) = self.gan.as_mut().and_then(|g| g.opt_aux.as_mut()) else {
+            bail!("step 4 needs the auxiliary loss's optimiser (loss.aux)")
+        };
         let loss = losses::aux_loss(fb, b, fa, a, &d_l, &d_r, alpha);
         let v = descend(opt, &loss);
         rep.losses.push(("aux", v));
@@ -336,16 +352,24 @@ impl Trainer {
     }
 
     /// The images the SMN's appearance term compares, in [0, 1] (config `loss.supervision`).
-    fn supervision(&self, a: &Tensor, b: &Tensor, fb: Option<&Tensor>, fa: Option<&Tensor>) -> (Tensor, Tensor) {
-        let fb = || fb.expect("supervision needs the STN").detach();
-        let fa = || fa.expect("supervision needs the STN").detach();
-        let (l, r) = match self.cfg.loss.supervision {
-            Supervision::Nir => (fb(), b.shallow_clone()),
-            Supervision::Vis => (a.shallow_clone(), fa()),
-            Supervision::Both => (Tensor::cat(&[a, &fb()], 1), Tensor::cat(&[&fa(), b], 1)),
-            Supervision::Cross => (a.shallow_clone(), b.shallow_clone()),
+    fn supervision(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        fb: Option<&Tensor>,
+        fa: Option<&Tensor>,
+    ) -> Result<(Tensor, Tensor)> {
+        let sup = self.cfg.loss.supervision;
+        let (l, r) = match (sup, fb.zip(fa)) {
+            (Supervision::Cross, _) => (a.shallow_clone(), b.shallow_clone()),
+            (Supervision::Nir, Some((fb, _))) => (fb.detach(), b.shallow_clone()),
+            (Supervision::Vis, Some((_, fa))) => (a.shallow_clone(), fa.detach()),
+            (Supervision::Both, Some((fb, fa))) => {
+                (Tensor::cat(&[a, &fb.detach()], 1), Tensor::cat(&[&fa.detach(), b], 1))
+            }
+            (s, None) => bail!("loss.supervision = {s:?} needs the STN's translations (model.translator is none)"),
         };
-        (to_unit(&l), to_unit(&r))
+        Ok((to_unit(&l), to_unit(&r)))
     }
 
     /// Forward pass for inference: the SMN's disparities for a batch, no graph.
@@ -379,7 +403,7 @@ impl Trainer {
             optim.extend(o.state());
         }
         let mut pool = vec![];
-        for (name, p) in [("a", &self.pool_a), ("b", &self.pool_b)] {
+        for (name, p) in self.gan.iter().flat_map(|g| [("a", &g.pool_a), ("b", &g.pool_b)]) {
             for (i, t) in p.images.iter().enumerate() {
                 pool.push((format!("pool_{name}.{i:04}"), t.shallow_clone()));
             }
@@ -400,7 +424,7 @@ impl Trainer {
         }
         let pools = checkpoint::read_tensors(&ckpt.join(checkpoint::POOL_FILE))?;
         let device = self.device;
-        for (name, pool) in [("a", &mut self.pool_a), ("b", &mut self.pool_b)] {
+        for (name, pool) in self.gan.iter_mut().flat_map(|g| [("a", &mut g.pool_a), ("b", &mut g.pool_b)]) {
             let mut keys: Vec<&String> = pools.keys().filter(|k| k.starts_with(&format!("pool_{name}."))).collect();
             keys.sort();
             pool.images = keys.into_iter().map(|k| pools[k].to_device(device)).collect();

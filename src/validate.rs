@@ -264,7 +264,7 @@ impl Validator {
             }
             None => {}
         }
-        if nets.stn.is_some() {
+        if nets.gan.is_some() {
             let fake = |v: &Image| -> Result<Image> {
                 Ok(infer::fake_nir(nets, cfg, device, v)?.expect("the networks have a translator"))
             };
@@ -302,7 +302,7 @@ pub fn aligned_report(
 ) -> Result<Vec<(String, f64, f64)>> {
     let pairs = read_aligned(root, max, cfg.data.width as usize, cfg.data.height as usize)?;
     let mut out = vec![];
-    if nets.stn.is_some() {
+    if nets.gan.is_some() {
         let (l1, ssim) = score_pairs(&pairs, |v| Ok(infer::fake_nir(nets, cfg, device, v)?.expect("a translator")))?;
         out.push(("fake NIR G_B(F(VIS))".to_string(), l1, ssim));
     }

@@ -27,7 +27,7 @@ fn shapes_of_every_network_at_tiny_sizes() {
         ]);
         let nets = Networks::new(&cfg, Device::Cpu);
         let x = Tensor::rand([2, 3, 64, 128], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
-        let stn = nets.stn.as_ref().unwrap();
+        let stn = nets.stn().unwrap();
         let fb = stn.to_b(&x);
         assert_eq!(fb.size(), vec![2, 3, 64, 128]);
         assert!(fb.abs().max().double_value(&[]) <= 1.0, "generators end in tanh");
@@ -36,7 +36,7 @@ fn shapes_of_every_network_at_tiny_sizes() {
         assert_eq!(g.cyc_a.size(), vec![2, 3, 64, 128]);
         assert_eq!(g.rec.is_some(), translator == "fcyclegan", "only F-cycleGAN has reconstructions");
         // 70x70 PatchGAN: three stride-2 4x4 convs, two stride-1 4x4 convs (padding 1).
-        let s = nets.d_a.as_ref().unwrap().forward(&x).size();
+        let s = nets.gan.as_ref().unwrap().d_a.forward(&x).size();
         assert_eq!(s, vec![2, 1, 64 / 8 - 2, 128 / 8 - 2]);
         let half = Tensor::rand([2, if input == "concat" { 6 } else { 3 }, 64, 128], (Kind::Float, Device::Cpu));
         let d = nets.smn.forward(&DispNet::prepare_input(&half, &half));
@@ -141,13 +141,16 @@ fn save_build_again_load_gives_the_same_outputs() {
     tch::manual_seed(2);
     let b = Networks::new(&cfg, Device::Cpu);
     let x = Tensor::rand([1, 3, 64, 64], (Kind::Float, Device::Cpu));
-    let before = max_abs_diff(&a.stn.as_ref().unwrap().to_b(&x), &b.stn.as_ref().unwrap().to_b(&x));
+    let before = max_abs_diff(&a.stn().unwrap().to_b(&x), &b.stn().unwrap().to_b(&x));
     assert!(before > 1e-4, "differently seeded networks differ");
     xstereo::checkpoint::load_networks(&b, dir.path()).unwrap();
     let xin = DispNet::prepare_input(&Tensor::cat(&[&x, &x], 1), &Tensor::cat(&[&x, &x], 1));
     tch::no_grad(|| {
-        assert_eq!(max_abs_diff(&a.stn.as_ref().unwrap().to_b(&x), &b.stn.as_ref().unwrap().to_b(&x)), 0.0);
-        assert_eq!(max_abs_diff(&a.d_b.as_ref().unwrap().forward(&x), &b.d_b.as_ref().unwrap().forward(&x)), 0.0);
+        assert_eq!(max_abs_diff(&a.stn().unwrap().to_b(&x), &b.stn().unwrap().to_b(&x)), 0.0);
+        assert_eq!(
+            max_abs_diff(&a.gan.as_ref().unwrap().d_b.forward(&x), &b.gan.as_ref().unwrap().d_b.forward(&x)),
+            0.0
+        );
         assert_eq!(max_abs_diff(&a.smn.forward(&xin).scales[0], &b.smn.forward(&xin).scales[0]), 0.0);
     });
 }

@@ -112,7 +112,7 @@ fn every_ablation_row_trains() {
         let has_aux = rep.losses.iter().any(|l| l.0 == "aux");
         assert_eq!(has_aux, cfg.loss.aux, "{row}: the aux step runs iff configured");
         if row == "only_smn" {
-            assert!(t.nets.stn.is_none() && stn == 0.0 && disc == 0.0);
+            assert!(t.nets.gan.is_none() && stn == 0.0 && disc == 0.0);
         } else {
             assert!(stn > 0.0 && disc > 0.0, "{row}: STN and D train");
         }

@@ -241,11 +241,11 @@ fn a_grey_nir_decoder_outputs_one_channel_replicated_and_trains() {
     let cfg = tiny_with(&["model.grey_nir=true"]);
     let nets = Networks::new(&cfg, Device::Cpu);
     let x = tch::Tensor::rand([1, 3, 64, 64], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
-    let fb = tch::no_grad(|| nets.stn.as_ref().unwrap().to_b(&x));
+    let fb = tch::no_grad(|| nets.stn().unwrap().to_b(&x));
     assert_eq!(fb.size(), vec![1, 3, 64, 64]);
     let spread = (fb.narrow(1, 0, 1) - fb.narrow(1, 2, 1)).abs().max().double_value(&[]);
     assert_eq!(spread, 0.0);
-    let fa = tch::no_grad(|| nets.stn.as_ref().unwrap().to_a(&x));
+    let fa = tch::no_grad(|| nets.stn().unwrap().to_a(&x));
     assert!((fa.narrow(1, 0, 1) - fa.narrow(1, 2, 1)).abs().max().double_value(&[]) > 0.0);
     let dir = tempfile::tempdir().unwrap();
     tiny_run(dir.path(), cfg);

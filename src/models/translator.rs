@@ -138,7 +138,8 @@ pub struct SpectralTranslator {
 }
 
 impl SpectralTranslator {
-    pub fn new(p: &nn::Path, translator: Translator, m: &ModelConfig) -> Self {
+    /// The translator `translator` names (None for `none`).
+    pub fn new(p: &nn::Path, translator: Translator, m: &ModelConfig) -> Option<Self> {
         let w = m.stn_width;
         let nir_ch = if m.grey_nir { 1 } else { 3 };
         let up = m.stn_upsample;
@@ -158,9 +159,9 @@ impl SpectralTranslator {
                     Decoder::new(p / "g_ba" / "dec", w, 0, 3, up),
                 ),
             },
-            Translator::None => panic!("SpectralTranslator::new called for translator = none"),
+            Translator::None => return None,
         };
-        SpectralTranslator { kind }
+        Some(SpectralTranslator { kind })
     }
 
     pub fn is_fcycle(&self) -> bool {
