@@ -3,14 +3,14 @@
 //! each view into the other's spectrum, a stereo network (DispNet) learns disparity from
 //! same-spectrum view synthesis, and the disparity in turn supervises the translation.
 //!
-//! Layout: `config` (presets and overlays), `models` (one file per network), `warp` and `losses` (pure
-//! tensor functions), `train` (the four optimisation steps), `run` (the training loop), `data`
-//! (datasets, loader, simulators), `io` and `draw` (files and pictures), `checkpoint`, `infer`, `eval`,
-//! `ablate`, `bench`, `summary`.
+//! Layers, top to bottom: `commands/` (ablate, bench, simulate, summary: front-ends over the rest);
+//! `run` (the training loop), `validate`, `infer`, `eval`, `outputs`; `train` (the four optimisation
+//! steps), `adam`, `pool`; `models/` (one file per network), `warp` and `losses` (pure tensor
+//! functions); `data/` (datasets, loader, procedural scenes), `checkpoint` (run folders and
+//! checkpoints), `io`, `draw`, `config`, `device`, `rng`.
 
-pub mod ablate;
 pub mod adam;
-pub mod bench;
+pub mod commands;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
@@ -25,8 +25,8 @@ pub mod outputs;
 pub mod pool;
 pub mod rng;
 pub mod run;
-pub mod simulate;
-pub mod summary;
 pub mod train;
 pub mod validate;
 pub mod warp;
+
+pub use commands::{ablate, bench, simulate, summary};
