@@ -121,8 +121,8 @@ class DispNet(nn.Module):
 
 def warp(img, d, sign):
     n, _, h, w = img.shape
-    xs = torch.arange(w, dtype=img.dtype).view(1, 1, 1, w)
-    ys = torch.arange(h, dtype=img.dtype).view(1, 1, h, 1)
+    xs = torch.arange(w, dtype=img.dtype, device=img.device).view(1, 1, 1, w)
+    ys = torch.arange(h, dtype=img.dtype, device=img.device).view(1, 1, h, 1)
     xsrc = xs + d * sign
     gx = xsrc * (2.0 / max(w - 1, 1)) - 1
     gy = (ys * (2.0 / max(h - 1, 1)) - 1).expand(n, 1, h, w)
@@ -198,7 +198,12 @@ def main():
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--pool", type=int, default=50)
+    ap.add_argument("--device", default="cpu", help="cpu or cuda (timings synchronise the GPU)")
     a = ap.parse_args()
+    dev = torch.device(a.device)
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+    if dev.type == "cuda":
+        torch.backends.cudnn.benchmark = True
     if a.threads:
         torch.set_num_threads(a.threads)
     w, h = map(int, a.size.split("x"))
@@ -209,18 +214,21 @@ def main():
     for m in (F, GA, GB, DA, DB):
         m.apply(gauss)
     S = DispNet(12, sw)
+    for m in (F, GA, GB, DA, DB, S):
+        m.to(dev)
     stn = list(F.parameters()) + list(GA.parameters()) + list(GB.parameters())
     opt_d = torch.optim.Adam(list(DA.parameters()) + list(DB.parameters()), 2e-4, betas=(0.5, 0.999))
     opt_g = torch.optim.Adam(stn, 2e-4, betas=(0.5, 0.999))
     opt_s = torch.optim.Adam(S.parameters(), 2e-4, betas=(0.9, 0.999))
     opt_x = torch.optim.Adam(stn, 2e-4, betas=(0.5, 0.999))
     pa, pb = Pool(a.pool), Pool(a.pool)
-    flip = lambda x: torch.where(torch.rand(x.shape[0], 1, 1, 1) < 0.5, x.flip(3), x)
+    flip = lambda x: torch.where(torch.rand(x.shape[0], 1, 1, 1, device=x.device) < 0.5, x.flip(3), x)
     unit = lambda x: (x + 1) * 0.5
     times, steps = [], [[], [], [], []]
     for it in range(a.warmup + a.iters):
-        A = torch.rand(a.batch, 3, h, w) * 2 - 1
-        B = torch.rand(a.batch, 3, h, w) * 2 - 1
+        A = torch.rand(a.batch, 3, h, w, device=dev) * 2 - 1
+        B = torch.rand(a.batch, 3, h, w, device=dev) * 2 - 1
+        sync()
         t0 = time.perf_counter()
         tt = t0
         ai, bi = flip(A), flip(B)
@@ -234,7 +242,7 @@ def main():
         lb = 0.5 * ((DB(bi) - 1) ** 2).mean() + 0.5 * (DB(pb.query(fb.detach())) ** 2).mean()
         (la + lb).backward()
         opt_d.step()
-        t1 = time.perf_counter(); s1 = t1 - tt; tt = t1
+        sync(); t1 = time.perf_counter(); s1 = t1 - tt; tt = t1
         # Step 2
         for p in list(DA.parameters()) + list(DB.parameters()):
             p.requires_grad_(False)
@@ -245,7 +253,7 @@ def main():
         opt_g.step()
         for p in list(DA.parameters()) + list(DB.parameters()):
             p.requires_grad_(True)
-        t1 = time.perf_counter(); s2 = t1 - tt; tt = t1
+        sync(); t1 = time.perf_counter(); s2 = t1 - tt; tt = t1
         # Step 3 (graph kept for step 4, as xstereo does)
         fbl, far = GB(F(A)), GA(F(B))
         opt_s.zero_grad()
@@ -254,7 +262,7 @@ def main():
         ls = smn_loss(disp, unit(fbl.detach()), unit(B))
         ls.backward()
         opt_s.step()
-        t1 = time.perf_counter(); s3 = t1 - tt; tt = t1
+        sync(); t1 = time.perf_counter(); s3 = t1 - tt; tt = t1
         # Step 4
         opt_x.zero_grad()
         up = lambda d: Fn.interpolate(d.detach(), size=(h, w), mode="bilinear", align_corners=False) * w
@@ -264,13 +272,13 @@ def main():
         lx = 20 * (masked_mean((fbl - wr).abs(), ml) + masked_mean((far - wl).abs(), mr))
         lx.backward()
         opt_x.step()
-        t1 = time.perf_counter(); s4 = t1 - tt
+        sync(); t1 = time.perf_counter(); s4 = t1 - tt
         if it >= a.warmup:
             times.append(t1 - t0)
             for k, v in enumerate((s1, s2, s3, s4)):
                 steps[k].append(v)
-    A1 = torch.rand(1, 3, h, w) * 2 - 1
-    B1 = torch.rand(1, 3, h, w) * 2 - 1
+    A1 = torch.rand(1, 3, h, w, device=dev) * 2 - 1
+    B1 = torch.rand(1, 3, h, w, device=dev) * 2 - 1
     inf = []
     with torch.no_grad():
         for it in range(a.warmup + max(3, a.iters)):
@@ -285,7 +293,8 @@ def main():
         "impl": "pytorch-eager", "torch": torch.__version__,
         "iteration_s": med(times), "steps_s": {"d": med(steps[0]), "g": med(steps[1]), "smn": med(steps[2]), "aux": med(steps[3])},
         "infer_s": med(inf), "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-        "size": f"{w}x{h}", "batch": a.batch, "threads": torch.get_num_threads(), "device": "cpu", "iters": a.iters,
+        "peak_gpu_mib": torch.cuda.max_memory_reserved() / 2**20 if dev.type == "cuda" else None,
+        "size": f"{w}x{h}", "batch": a.batch, "threads": torch.get_num_threads(), "device": a.device, "iters": a.iters,
     }))
 
 

@@ -4,6 +4,15 @@ use anyhow::{bail, Result};
 use tch::Device;
 
 /// Parses a device name; `auto` is CUDA:0 where libtorch sees a GPU, else the CPU.
+/// Settings for speed on `device`: on CUDA, cuDNN autotuning (the networks always see one input size,
+/// so the search runs once per shape). TF32 for cuDNN convolutions is libtorch's default already, and
+/// the networks have no matrix products outside convolutions.
+pub fn tune_for(device: Device) {
+    if matches!(device, Device::Cuda(_)) {
+        tch::Cuda::cudnn_set_benchmark(true);
+    }
+}
+
 /// The libtorch this build is pinned to (`scripts/libtorch.sh` installs it; checkpoints record it).
 pub const LIBTORCH_VERSION: &str = "2.11.0";
 

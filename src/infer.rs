@@ -24,6 +24,7 @@ impl Model {
     pub fn load(dir: &Path, device: Device) -> Result<Model> {
         let ckpt = checkpoint::resolve(dir)?;
         let cfg = checkpoint::read_config(&ckpt)?;
+        crate::device::tune_for(device);
         let nets = Networks::new(&cfg, device);
         checkpoint::load_networks(&nets, &ckpt)?;
         Ok(Model { cfg, nets, device, checkpoint: ckpt })

@@ -93,6 +93,7 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
 
     let src = data::open_source(&cfg)?;
     let validator = Validator::open(&cfg)?;
+    crate::device::tune_for(opts.device);
     let mut trainer = Trainer::new(&cfg, opts.device, seed);
     let mut last_ckpt = None;
     if let Some(p) = &resume_from {

@@ -1,7 +1,8 @@
 //! `xstereo bench`: what a training iteration and an inference cost on this machine. The median
 //! seconds of each of the four steps and of a whole iteration (after warm-up iterations), the latency
 //! of one inference pair (translator + SMN + upsampling, as `infer` runs it), the time the trainer
-//! waited for data, and the peak resident memory, as one JSON line. `--what losses` times the warper
+//! waited for data, the peak resident memory and, on CUDA, the peak GPU memory of this process
+//! (sampled with `nvidia-smi` every 20 ms; tch exposes no allocator statistics), as one JSON line. `--what losses` times the warper
 //! and the SMN loss alone, forward and backward.
 
 use crate::config::Config;
@@ -44,6 +45,51 @@ pub fn peak_rss_mb() -> f64 {
         .unwrap_or(f64::NAN)
 }
 
+/// GPU memory (MiB) used by process `pid` as `nvidia-smi` reports it, or None without one.
+fn gpu_used_mib(pid: u32) -> Option<u64> {
+    let out = std::process::Command::new("nvidia-smi")
+        .args(["--query-compute-apps=pid,used_memory", "--format=csv,noheader,nounits"])
+        .output()
+        .ok()?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    text.lines()
+        .filter_map(|l| l.split_once(','))
+        .filter(|(p, _)| p.trim().parse::<u32>().ok() == Some(pid))
+        .filter_map(|(_, m)| m.trim().parse::<u64>().ok())
+        .max()
+}
+
+/// Samples this process's GPU memory in a thread until `finish`: the peak in MiB (None off CUDA or
+/// where `nvidia-smi` is missing).
+struct GpuMemoryWatch {
+    stop: Arc<std::sync::atomic::AtomicBool>,
+    handle: Option<std::thread::JoinHandle<Option<u64>>>,
+}
+
+impl GpuMemoryWatch {
+    fn start(device: Device) -> GpuMemoryWatch {
+        let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let handle = matches!(device, Device::Cuda(_)).then(|| {
+            let stop = stop.clone();
+            std::thread::spawn(move || {
+                let pid = std::process::id();
+                let mut peak = gpu_used_mib(pid);
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    peak = peak.max(gpu_used_mib(pid));
+                    std::thread::sleep(std::time::Duration::from_millis(20));
+                }
+                peak.max(gpu_used_mib(pid))
+            })
+        });
+        GpuMemoryWatch { stop, handle }
+    }
+
+    fn finish(mut self) -> Option<u64> {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.handle.take().and_then(|h| h.join().ok().flatten())
+    }
+}
+
 fn sync(device: Device) {
     if let Device::Cuda(i) = device {
         tch::Cuda::synchronize(i as i64);
@@ -68,6 +114,8 @@ pub fn bench_train(
     ));
     let opts = LoaderOptions { skip_bad: false, ..LoaderOptions::from_config(cfg, seed, 0) };
     let mut loader = Loader::new(src, Prepare::from_config(cfg), opts);
+    let gpu = GpuMemoryWatch::start(device);
+    crate::device::tune_for(device);
     let mut trainer = Trainer::new(cfg, device, seed);
     trainer.sync_timing = true;
     let (mut it_s, mut steps): (Vec<f64>, [Vec<f64>; 4]) = (vec![], Default::default());
@@ -114,6 +162,7 @@ pub fn bench_train(
         "infer_s": median(&mut inf),
         "data_wait_s": median(&mut wait_s),
         "peak_rss_mb": peak_rss_mb(),
+        "peak_gpu_mib": gpu.finish(),
         "size": format!("{w}x{h}"),
         "batch": cfg.train.batch,
         "threads": threads,
