@@ -10,8 +10,8 @@
 //! checkpoints), `io`, `draw`, `config`, `device`, `rng`.
 
 pub mod adam;
-pub mod commands;
 pub mod checkpoint;
+pub mod commands;
 pub mod config;
 pub mod data;
 pub mod device;

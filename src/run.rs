@@ -128,13 +128,9 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
     );
     let mut loader =
         Loader::new(src.clone(), Prepare::from_config(&cfg), LoaderOptions::from_config(&cfg, seed, trainer.step));
-    let mut metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(dir.metrics())
-        .with_context(|| format!("cannot open {}", dir.metrics().display()))?;
+    let mut metrics = MetricsWriter::open(&dir, loader.waited)?;
     if let (Some(v), true) = (&validator, trainer.step == 0) {
-        writeln!(metrics, "{}", tagged_record(0, "reference", &v.references))?;
+        metrics.values(0, "reference", &v.references)?;
         tracing::info!("validation references: {}", short_values(&v.references));
     }
     let mut val_msg = String::new();
@@ -147,9 +143,7 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
     bar.set_position(trainer.step);
     let stop = stop_flag();
     let started = trainer.step;
-    let mut window_t = Instant::now();
-    let mut window_n = 0u64;
-    let mut window_wait = loader.waited;
+    let t = &cfg.train;
     let mut msg: Vec<String> = vec![];
     while trainer.step < total {
         if opts.max_steps.is_some_and(|m| trainer.step - started >= m) {
@@ -166,10 +160,10 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
                 return Err(e);
             }
         };
-        window_n += 1;
+        metrics.tick();
         let done = trainer.step;
         bar.set_position(done);
-        if done.is_multiple_of(cfg.train.log_every) || done == total {
+        if due(t.log_every, done, total) {
             // The one host read-back of the losses for these log_every iterations (and the NaN guard).
             let losses = match trainer.flush() {
                 Ok(v) => v,
@@ -184,42 +178,22 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
                 .map(|(k, v)| format!("{k} {v:.3}"))
                 .collect();
             bar.set_message(format!("{}{}{val_msg}", if warm { "warm-up " } else { "" }, msg.join(" ")));
-            let secs = window_t.elapsed().as_secs_f64() / window_n.max(1) as f64;
-            let wait = (loader.waited - window_wait).as_secs_f64() / window_n.max(1) as f64;
-            let mut rec = serde_json::Map::new();
-            rec.insert("step".into(), done.into());
-            rec.insert("epoch".into(), (step / per_epoch).into());
-            rec.insert("phase".into(), (if warm { "warmup" } else { "full" }).into());
-            for (k, v) in &losses {
-                rec.insert((*k).into(), serde_json::json!(v));
-            }
-            rec.insert("lr".into(), cfg.train.lr.into());
-            // The SMN's learning rate ("smn_lr" is its left-right consistency term).
-            rec.insert("lr_smn".into(), trainer.opt_s.lr.into());
-            rec.insert("sec_per_step".into(), serde_json::json!(secs));
-            rec.insert("data_wait_s".into(), serde_json::json!(wait));
-            rec.insert("steps_s".into(), serde_json::json!(rep.step_s));
-            writeln!(metrics, "{}", serde_json::Value::Object(rec))?;
-            metrics.flush()?;
-            window_t = Instant::now();
-            window_n = 0;
-            window_wait = loader.waited;
+            let phase = if warm { "warmup" } else { "full" };
+            let lrs = (t.lr, trainer.opt_s.lr);
+            metrics.losses(done, step / per_epoch, phase, &losses, lrs, rep.step_s, loader.waited)?;
         }
-        if cfg.train.sample_every > 0 && (done.is_multiple_of(cfg.train.sample_every) || done == total) {
-            let path = dir.sample(done);
-            sample_grid(&trainer, &a, &b).and_then(|c| c.save(&path)).context("writing sample grid")?;
+        if due(t.sample_every, done, total) {
+            sample_grid(&trainer, &a, &b).and_then(|c| c.save(&dir.sample(done))).context("writing sample grid")?;
         }
         let stopping = stop.load(Ordering::SeqCst);
         let mut saved = false;
-        if done.is_multiple_of(cfg.train.checkpoint_every) || done == total || stopping {
+        if due(t.checkpoint_every, done, total) || stopping {
             last_ckpt = Some(trainer.save(run, done / per_epoch)?);
             saved = true;
         }
-        let val_due = (cfg.train.val_every > 0 && done.is_multiple_of(cfg.train.val_every)) || done == total;
-        if let (Some(v), true) = (&validator, val_due) {
+        if let (Some(v), true) = (&validator, due(t.val_every, done, total)) {
             let values = v.run(&trainer.nets, &cfg, opts.device).context("validation")?;
-            writeln!(metrics, "{}", tagged_record(done, "val", &values))?;
-            metrics.flush()?;
+            metrics.values(done, "val", &values)?;
             val_msg = format!(" | val {}", short_values(&values));
             bar.set_message(format!("{}{val_msg}", msg.join(" ")));
             if !opts.quiet {
@@ -257,6 +231,79 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
     let ckpt = last_ckpt.unwrap();
     tracing::info!("checkpoint {}", ckpt.display());
     Ok(ckpt)
+}
+
+/// Whether a cadence of `every` iterations (0: never) is due after `done` of `total`: the last
+/// iteration always is.
+fn due(every: u64, done: u64, total: u64) -> bool {
+    (every > 0 && done.is_multiple_of(every)) || done == total
+}
+
+/// `metrics.jsonl`: one loss record every `log_every` iterations (the terms, learning rates, seconds
+/// per iteration and data wait over the window since the last record) and the tagged value records.
+struct MetricsWriter {
+    file: std::fs::File,
+    window_t: Instant,
+    window_n: u64,
+    window_wait: std::time::Duration,
+}
+
+impl MetricsWriter {
+    fn open(dir: &RunDir, waited: std::time::Duration) -> Result<MetricsWriter> {
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(dir.metrics())
+            .with_context(|| format!("cannot open {}", dir.metrics().display()))?;
+        Ok(MetricsWriter { file, window_t: Instant::now(), window_n: 0, window_wait: waited })
+    }
+
+    /// One more iteration in the window.
+    fn tick(&mut self) {
+        self.window_n += 1;
+    }
+
+    /// The loss record after iteration `done`; `lrs` = (GAN steps', SMN's); `waited`: the loader's total.
+    #[allow(clippy::too_many_arguments)]
+    fn losses(
+        &mut self,
+        done: u64,
+        epoch: u64,
+        phase: &str,
+        losses: &[(&str, f64)],
+        lrs: (f64, f64),
+        step_s: [f64; 4],
+        waited: std::time::Duration,
+    ) -> Result<()> {
+        let n = self.window_n.max(1) as f64;
+        let mut rec = serde_json::Map::new();
+        rec.insert("step".into(), done.into());
+        rec.insert("epoch".into(), epoch.into());
+        rec.insert("phase".into(), phase.into());
+        for (k, v) in losses {
+            rec.insert((*k).into(), serde_json::json!(v));
+        }
+        rec.insert("lr".into(), lrs.0.into());
+        // The SMN's learning rate ("smn_lr" is its left-right consistency term).
+        rec.insert("lr_smn".into(), lrs.1.into());
+        rec.insert("sec_per_step".into(), serde_json::json!(self.window_t.elapsed().as_secs_f64() / n));
+        rec.insert("data_wait_s".into(), serde_json::json!((waited - self.window_wait).as_secs_f64() / n));
+        rec.insert("steps_s".into(), serde_json::json!(step_s));
+        self.write(&serde_json::Value::Object(rec))?;
+        (self.window_t, self.window_n, self.window_wait) = (Instant::now(), 0, waited);
+        Ok(())
+    }
+
+    /// A record of `kind` ("reference", "val") at `step` with flat values.
+    fn values(&mut self, step: u64, kind: &str, values: &[(String, f64)]) -> Result<()> {
+        self.write(&tagged_record(step, kind, values))
+    }
+
+    fn write(&mut self, v: &serde_json::Value) -> Result<()> {
+        writeln!(self.file, "{v}")?;
+        self.file.flush()?;
+        Ok(())
+    }
 }
 
 /// A `metrics.jsonl` record of `kind` ("reference", "val") at `step` with flat values.
