@@ -218,3 +218,53 @@ pub fn dense_markdown(r: &DenseReport) -> String {
     s.push_str(&format!("\n{:.3} s per pair\n", r.seconds_per_pair));
     s
 }
+
+/// The evaluation data of `eval` and `ablate`: a folder layout with dense ground truth, or a PittsStereo
+/// tree with keypoints.
+pub enum EvalSource {
+    Dense(crate::data::folder::FolderSource),
+    Pitts(PittsSource),
+}
+
+/// What an `EvalSource` reports.
+#[derive(Debug, Clone, Serialize)]
+#[serde(untagged)]
+pub enum Report {
+    Dense(DenseReport),
+    Materials(MaterialReport),
+}
+
+impl EvalSource {
+    /// `data` in `format` (folder or pittsstereo; PittsStereo's `collections`, default its test ones).
+    pub fn open(
+        data: &std::path::Path,
+        format: crate::config::DataFormat,
+        collections: Option<&[String]>,
+    ) -> Result<Self> {
+        use crate::config::DataFormat;
+        Ok(match format {
+            DataFormat::Folder => EvalSource::Dense(crate::data::folder::FolderSource::open(data)?),
+            DataFormat::Pittsstereo => EvalSource::Pitts(PittsSource::open(data, collections, true)?),
+            f => bail!("evaluation data in format {f:?} is not supported (folder or pittsstereo)"),
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        match self {
+            EvalSource::Dense(s) => s.entries.len(),
+            EvalSource::Pitts(s) => s.entries.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Scores `predict` (disparity in pixels) on every pair, calling `progress` after each.
+    pub fn run(&self, predict: impl FnMut(&RawPair) -> Result<Pfm>, progress: impl FnMut()) -> Result<Report> {
+        Ok(match self {
+            EvalSource::Dense(s) => Report::Dense(eval_dense(s, predict, progress)?),
+            EvalSource::Pitts(s) => Report::Materials(eval_pitts(s, predict, progress)?),
+        })
+    }
+}

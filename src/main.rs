@@ -357,25 +357,22 @@ fn write_outputs(
     png: Option<&Path>,
     extra: &OutputArgs,
 ) -> Result<(f32, f32)> {
-    let l = io::read_image(left)?;
-    let r = io::read_image(right)?;
-    if (l.w, l.h) != (r.w, r.h) {
-        bail!(
-            "left/right size mismatch: {} is {}x{} but {} is {}x{}",
-            left.display(),
-            l.w,
-            l.h,
-            right.display(),
-            r.w,
-            r.h
-        );
-    }
+    let pair = data::RawPair {
+        name: left.display().to_string(),
+        left_path: left.to_path_buf(),
+        right_path: right.to_path_buf(),
+        left: io::read_image(left)?,
+        right: io::read_image(right)?,
+        disp: None,
+    };
+    data::check_pair(&pair)?;
+    let (l, r) = (&pair.left, &pair.right);
     let calib = extra.calib()?;
     if extra.needs_depth() && calib.is_none() {
         bail!("--depth, --depth-png and --ply need --focal F --baseline B (or --calib calib.txt)");
     }
     let pair = || format!("pair {} / {}", left.display(), right.display());
-    let (mut d, d_r) = model.disparity_lr(&l, &r).with_context(pair)?;
+    let (mut d, d_r) = model.disparity_lr(l, r).with_context(pair)?;
     if extra.confidence.is_some() || extra.mask_below.is_some() {
         let conf = outputs::lr_confidence(&d, &d_r, 1.0);
         if let Some(p) = &extra.confidence {
@@ -408,7 +405,7 @@ fn write_outputs(
             io::write_png16(p, z.w, z.h, outputs::depth_png_values(&z))?;
         }
         if let Some(p) = &extra.ply {
-            outputs::write_ply(p, &z, &l, c)?;
+            outputs::write_ply(p, &z, l, c)?;
         }
     }
     Ok(range)
@@ -579,21 +576,19 @@ fn eval_cmd(g: &Global, a: EvalArgs) -> Result<()> {
                 rows.iter().map(|r| serde_json::json!({"method": r.0, "l1": r.1, "ssim": r.2})).collect(),
             )
         }
-        EvalFormat::Pittsstereo => {
+        EvalFormat::Pittsstereo | EvalFormat::Folder => {
+            let format = if a.format == EvalFormat::Folder { DataFormat::Folder } else { DataFormat::Pittsstereo };
             let cols = (!a.collections.is_empty()).then_some(a.collections.as_slice());
-            let src = data::pitts::PittsSource::open(root, cols, true)?;
-            let b = bar(src.entries.len() as u64);
-            let r = eval::eval_pitts(&src, |p| model.disparity_pair(p), || b.inc(1))?;
+            let src = eval::EvalSource::open(root, format, cols)?;
+            let b = bar(src.len() as u64);
+            let r = src.run(|p| model.disparity_pair(p), || b.inc(1))?;
             b.finish_and_clear();
-            println!("{}", eval::material_markdown(&model.checkpoint.display().to_string(), &r));
-            serde_json::to_value(&r)?
-        }
-        EvalFormat::Folder => {
-            let src = data::folder::FolderSource::open(root)?;
-            let b = bar(src.entries.len() as u64);
-            let r = eval::eval_dense(&src, |p| model.disparity_pair(p), || b.inc(1))?;
-            b.finish_and_clear();
-            println!("{}", eval::dense_markdown(&r));
+            match &r {
+                eval::Report::Materials(m) => {
+                    println!("{}", eval::material_markdown(&model.checkpoint.display().to_string(), m))
+                }
+                eval::Report::Dense(d) => println!("{}", eval::dense_markdown(d)),
+            }
             serde_json::to_value(&r)?
         }
     };

@@ -4,9 +4,8 @@
 
 use crate::config::{Config, DataFormat};
 use crate::data::folder::FolderSource;
-use crate::data::pitts::PittsSource;
 use crate::data::RawPair;
-use crate::eval::{eval_dense, eval_pitts, oracle_constant, untrained_constant};
+use crate::eval::{eval_dense, oracle_constant, untrained_constant, DenseReport, EvalSource, Report};
 use crate::infer::Model;
 use crate::io::Pfm;
 use crate::run::{train, TrainOptions};
@@ -87,25 +86,25 @@ pub fn ablate(o: &AblateOptions) -> Result<Vec<RowResult>> {
 
 /// Evaluates a model: per-material RMSE and Mean on PittsStereo, or dense RMSE / EPE / bad-N.
 pub fn evaluate(model: &Model, data: &Path, format: DataFormat) -> Result<Vec<(String, f64)>> {
-    match format {
-        DataFormat::Pittsstereo => {
-            let src = PittsSource::open(data, None, true)?;
-            let r = eval_pitts(&src, |p| model.disparity_pair(p), || {})?;
+    match EvalSource::open(data, format, None)?.run(|p| model.disparity_pair(p), || {})? {
+        Report::Materials(r) => {
             let mut v: Vec<(String, f64)> = r.classes.iter().map(|c| (c.0.clone(), c.1)).collect();
             v.push(("Mean".into(), r.mean));
             v.push(("s/pair".into(), r.seconds_per_pair));
             Ok(v)
         }
-        DataFormat::Folder => evaluate_dense(data, |p| model.disparity_pair(p)),
-        f => bail!("ablate: evaluation data in format {f:?} is not supported (use folder or pittsstereo)"),
+        Report::Dense(r) => Ok(dense_values(&r)),
     }
 }
 
 /// Dense evaluation of any predictor on the folder layout at `data`: per-scene RMSE and bad-2, mean
 /// RMSE, EPE, bad-2 and bad-3, seconds per pair.
 pub fn evaluate_dense(data: &Path, predict: impl FnMut(&RawPair) -> Result<Pfm>) -> Result<Vec<(String, f64)>> {
-    let src = FolderSource::open(data)?;
-    let r = eval_dense(&src, predict, || {})?;
+    Ok(dense_values(&eval_dense(&FolderSource::open(data)?, predict, || {})?))
+}
+
+/// A dense report as the table's values: per-scene RMSE and bad-2, the means, seconds per pair.
+fn dense_values(r: &DenseReport) -> Vec<(String, f64)> {
     let mut v = vec![];
     for (n, m) in &r.scenes {
         v.push((format!("{n} RMSE"), m.rmse));
@@ -116,7 +115,7 @@ pub fn evaluate_dense(data: &Path, predict: impl FnMut(&RawPair) -> Result<Pfm>)
     v.push(("mean bad-2".into(), r.mean.bad2));
     v.push(("mean bad-3".into(), r.mean.bad3));
     v.push(("s/pair".into(), r.seconds_per_pair));
-    Ok(v)
+    v
 }
 
 /// The two constants every learned row must beat, on dense ground truth: the untrained network's
