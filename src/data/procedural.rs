@@ -7,8 +7,10 @@
 //! (NIR) at x_r sees the surface point x_l = x_r + d: the ground truth (disparity of the left view, in
 //! pixels, `d = x_left - x_right`) is exact. Materials change appearance between spectra as in real NIR:
 //! generic paint follows the real-fitted RGB->NIR model (`nir.rs`), vegetation is dark green in VIS and
-//! bright in NIR, dark clothing turns bright, lights blaze in NIR, and some printed patterns are visible
-//! in one spectrum only. The NIR camera has its own gain and offset.
+//! bright in NIR, dark clothing turns bright, lights blaze in NIR, and printed patterns are visible in
+//! VIS only. Appearance is shading times albedo: the shading (geometry) is shared by both spectra, the
+//! albedo is each material's own in each (see `Surface::shade`). The NIR camera has its own gain and
+//! offset.
 
 use super::nir::NirModel;
 use super::{PairSource, RawPair};
