@@ -2,10 +2,10 @@
 //!
 //! A run folder (`RunDir`) holds the resolved `config.toml`, `metrics.jsonl`, `loss_curves.png`,
 //! `samples/step-<N>.png`, `checkpoints/step-<N>/` and `best/` (a copy of the checkpoint with the best
-//! validation score, with `val.json`). A checkpoint is a folder holding one `.safetensors` per network group (stn, disc, smn), the
-//! optimisers' moments and the history pools (`optim.safetensors`, `pool.safetensors`), the resolved
-//! config (`config.toml`) and `state.json` (step, epoch, seed, data order position, RNG state,
-//! optimiser step counts, versions). It is written under a temporary name and renamed into place, so a
+//! validation score, with `val.json`). A checkpoint is a folder holding one `.safetensors` per network
+//! group (stn, disc, smn), the optimisers' moments and the history pools (`optim.safetensors`,
+//! `pool.safetensors`), the resolved config (`config.toml`) and `state.json` (step, epoch, seed, data
+//! order position, RNG state, optimiser step counts, versions). It is written under a temporary name and renamed into place, so a
 //! write that is cut off never replaces the previous checkpoint. The last K are kept.
 
 use crate::config::Config;

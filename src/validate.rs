@@ -224,24 +224,26 @@ impl Validator {
         if !self.procedural.is_empty() {
             let (l1, ssim) = score_scenes(&self.procedural, grey)?;
             out.extend([("trans_proc_l1_grey".into(), l1), ("trans_proc_ssim_grey".into(), ssim)]);
-            out.push(("sup_nir_ratio_true".into(), self.mean_supervision_ratio(cfg, |s| Ok(s.nir.clone()))?));
-            out.push(("sup_nir_ratio_grey".into(), self.mean_supervision_ratio(cfg, |s| Ok(s.vis.to_grey()))?));
+            let greys: Vec<Image> = self.procedural.iter().map(|s| s.vis.to_grey()).collect();
+            out.push((
+                "sup_nir_ratio_true".into(),
+                self.mean_supervision_ratio(cfg, self.procedural.iter().map(|s| &s.nir)),
+            ));
+            out.push(("sup_nir_ratio_grey".into(), self.mean_supervision_ratio(cfg, &greys)));
         }
         Ok(out)
     }
 
-    /// `supervision_ratio` of `left(scene)` against each procedural scene's right NIR, averaged.
-    fn mean_supervision_ratio(
-        &self,
-        cfg: &Config,
-        mut left: impl FnMut(&ProceduralScene) -> Result<Image>,
-    ) -> Result<f64> {
+    /// `supervision_ratio` of each scene's left image in `lefts` (in scene order) against its right NIR,
+    /// averaged.
+    fn mean_supervision_ratio<'a>(&self, cfg: &Config, lefts: impl IntoIterator<Item = &'a Image>) -> f64 {
         let wt = losses::SmnWeights::from(&cfg.loss);
-        let mut sum = 0.0;
-        for s in &self.procedural {
-            sum += supervision_ratio(&left(s)?, &s.right_nir, &s.disp, &wt);
-        }
-        Ok(sum / self.procedural.len().max(1) as f64)
+        let sum: f64 = lefts
+            .into_iter()
+            .zip(&self.procedural)
+            .map(|(l, s)| supervision_ratio(l, &s.right_nir, &s.disp, &wt))
+            .sum();
+        sum / self.procedural.len().max(1) as f64
     }
 
     /// Scores the networks: matching metrics (`val_*`) and translation metrics (`trans_*`).
@@ -273,8 +275,11 @@ impl Validator {
                 out.extend([("trans_real_l1".into(), l1), ("trans_real_ssim".into(), ssim)]);
             }
             if !self.procedural.is_empty() {
-                let (l1, ssim) = score_scenes(&self.procedural, fake)?;
-                let ratio = self.mean_supervision_ratio(cfg, |s| fake(&s.vis))?;
+                // One translation per scene, for both scores.
+                let fakes = self.procedural.iter().map(|s| fake(&s.vis)).collect::<Result<Vec<_>>>()?;
+                let (l1, ssim) =
+                    score_views(fakes.iter().zip(&self.procedural).map(|(f, s)| (f, &s.nir)), |f| Ok(f.clone()))?;
+                let ratio = self.mean_supervision_ratio(cfg, &fakes);
                 out.extend([
                     ("trans_proc_l1".into(), l1),
                     ("trans_proc_ssim".into(), ssim),

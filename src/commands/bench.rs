@@ -2,8 +2,8 @@
 //! seconds of each of the four steps and of a whole iteration (after warm-up iterations), the latency
 //! of one inference pair (translator + SMN + upsampling, as `infer` runs it), the time the trainer
 //! waited for data, the peak resident memory and, on CUDA, the peak GPU memory of this process
-//! (sampled with `nvidia-smi` every 20 ms; tch exposes no allocator statistics), as one JSON line. `--what losses` times the warper
-//! and the SMN loss alone, forward and backward.
+//! (sampled with `nvidia-smi` every 20 ms; tch exposes no allocator statistics), as one JSON line.
+//! `--what losses` times the warper and the SMN loss alone, forward and backward.
 
 use crate::config::Config;
 use crate::data::{

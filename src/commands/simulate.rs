@@ -50,11 +50,13 @@ pub fn procedural(
     mut progress: impl FnMut(&str),
 ) -> Result<()> {
     for i in 0..count {
-        let p = procedural::scene_with(seed, i as u64, w, h, right);
+        let views = procedural::scene_views(seed, i as u64, w, h);
+        // The left view's true NIR: what a perfect translator would give (the translation's ceiling).
+        let left_nir = views.left_nir.clone();
+        let p = procedural::pair_of(views, seed, i as u64, right);
         let dir = out.join(&p.name);
         write_png(&dir.join("left.png"), &p.left)?;
-        // The left view's true NIR: what a perfect translator would give (the translation's ceiling).
-        write_png(&dir.join("left_nir.png"), &procedural::scene_views(seed, i as u64, w, h).left_nir)?;
+        write_png(&dir.join("left_nir.png"), &left_nir)?;
         write_png(&dir.join("right.png"), &p.right)?;
         write_pfm(&dir.join("disp.pfm"), p.disp.as_ref().unwrap())?;
         let meta = serde_json::json!({

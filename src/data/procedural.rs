@@ -238,7 +238,12 @@ pub fn scene(seed: u64, index: u64, w: usize, h: usize) -> RawPair {
 
 /// One scene with the right view in the given spectrum (`Vis`: the same-spectrum control).
 pub fn scene_with(seed: u64, index: u64, w: usize, h: usize, right: Spectrum) -> RawPair {
-    let v = scene_views(seed, index, w, h);
+    pair_of(scene_views(seed, index, w, h), seed, index, right)
+}
+
+/// The rendered views `v` of scene `index` of `seed` as a pair: left VIS, the right view in `right`,
+/// the ground truth.
+pub fn pair_of(v: SceneViews, seed: u64, index: u64, right: Spectrum) -> RawPair {
     let name = format!("proc_{seed}_{index:05}");
     RawPair {
         name: name.clone(),
