@@ -1,29 +1,67 @@
 #!/usr/bin/env bash
-# xstereo against PyTorch eager on this machine, same networks, sizes, batch and threads: one JSON line
-# each, then the ratios (xstereo / PyTorch; below 1 is faster or smaller).
-# Usage: scripts/bench_compare.sh CONFIG WxH BATCH [ITERS] [WARMUP] [THREADS]
+# xstereo against the lean PyTorch eager reference (scripts/pytorch_reference.py) on this machine: the
+# same networks, sizes, batch, threads and precision, timed in the same run, one after the other.
+# With no size given it runs the three sizes of issue 15: 128x128 batch 4 at the cpu-small widths,
+# 256x192 batch 1 and 512x384 batch 1 at the paper's widths. PyTorch runs twice per size, with step 4
+# keeping step 3's translation graph and with step 4 recomputing it; each ratio is taken against the
+# better of the two for that figure (the strongest baseline). Prints the JSON lines, then a Markdown
+# table of ratios (xstereo / PyTorch; below 1 is faster or smaller).
+# Usage: scripts/bench_compare.sh [--precision fp32|bf16] [--threads N] [CONFIG WxH BATCH [ITERS] [WARMUP]]
 set -euo pipefail
 cd "$(dirname "$0")/.."
-cfg="$1"; size="$2"; batch="$3"; iters="${4:-5}"; warm="${5:-2}"; threads="${6:-$(nproc)}"
+precision=fp32; threads=2
+while [[ "${1:-}" == --* ]]; do
+  case "$1" in
+    --precision) precision="$2"; shift 2 ;;
+    --threads) threads="$2"; shift 2 ;;
+    *) echo "bench_compare: unknown option $1" >&2; exit 2 ;;
+  esac
+done
 eval "$(scripts/libtorch.sh --env)"
 cargo build --release --quiet
 py="${XSTEREO_PYTHON:-$(dirname "$(dirname "$(dirname "$(dirname "$LIBTORCH")")")")/bin/python}"
 [[ -x "$py" ]] || { echo "bench_compare: no Python beside libtorch at $py; set XSTEREO_PYTHON to a python with torch" >&2; exit 1; }
-read -r sw mw pool < <("$py" - "$cfg" <<'PY'
+if [[ $# -ge 3 ]]; then
+  runs=("$1 $2 $3 ${4:-5} ${5:-2}")
+else
+  runs=("configs/cpu-small.toml 128x128 4 5 2" "configs/paper.toml 256x192 1 3 1" "configs/paper.toml 512x384 1 2 1")
+fi
+echo "machine: $(lscpu | sed -n 's/^Model name: *//p' | head -1), $(nproc) cores; threads $threads; precision $precision"
+lines=()
+for r in "${runs[@]}"; do
+  read -r cfg size batch iters warm <<< "$r"
+  read -r sw mw pool up grey < <("$py" - "$cfg" <<'PY'
 import sys, tomllib
 c = tomllib.load(open(sys.argv[1], "rb"))
 m, l = c.get("model", {}), c.get("loss", {})
-print(m.get("stn_width", 1.0), m.get("smn_width", 1.0), l.get("pool_size", 50))
+print(m.get("stn_width", 1.0), m.get("smn_width", 1.0), l.get("pool_size", 50), m.get("stn_upsample", "transpose"),
+      "--grey-nir" if m.get("grey_nir", False) else "")
 PY
 )
-echo "machine: $(lscpu | sed -n 's/^Model name: *//p' | head -1), $(nproc) cores; threads $threads; $cfg at $size, batch $batch, $iters timed after $warm"
-rs=$(target/release/xstereo bench --config "$cfg" --size "$size" --set "train.batch=$batch" --iters "$iters" --warmup "$warm" --threads "$threads" --device cpu 2>/dev/null)
-echo "xstereo: $rs"
-pt=$("$py" -W ignore scripts/pytorch_reference.py --width "$sw" --smn-width "$mw" --pool "$pool" --size "$size" --batch "$batch" --iters "$iters" --warmup "$warm" --threads "$threads")
-echo "pytorch: $pt"
-"$py" - "$rs" "$pt" <<'PY'
+  rs=$(target/release/xstereo bench --config "$cfg" --size "$size" --set "train.batch=$batch" --set "train.precision=$precision" \
+       --iters "$iters" --warmup "$warm" --threads "$threads" --device cpu 2>/dev/null)
+  echo "xstereo $cfg $size batch $batch: $rs"
+  pts=()
+  for s4 in keep recompute; do
+    # shellcheck disable=SC2086  # $grey is empty or one flag
+    pt=$("$py" -W ignore scripts/pytorch_reference.py --width "$sw" --smn-width "$mw" --pool "$pool" --upsample "$up" $grey \
+         --size "$size" --batch "$batch" --iters "$iters" --warmup "$warm" --threads "$threads" --step4 "$s4" --precision "$precision")
+    echo "pytorch ($s4) $cfg $size batch $batch: $pt"
+    pts+=("$pt")
+  done
+  lines+=("$(basename "$cfg" .toml) $size b$batch	$rs	${pts[0]}	${pts[1]}")
+done
+printf '%s\n' "${lines[@]}" | "$py" -c '
 import json, sys
-r, p = json.loads(sys.argv[1]), json.loads(sys.argv[2])
-print("ratio iteration %.3f, inference %.3f, peak memory %.3f" % (r["iteration_s"] / p["iteration_s"], r["infer_s"] / p["infer_s"], r["peak_rss_mb"] / p["peak_rss_mb"]))
-print("ratio per step: " + ", ".join("%s %.3f" % (k, r["steps_s"][k] / p["steps_s"][k]) for k in ("d", "g", "smn", "aux")))
-PY
+print("| size | iteration | inference | peak RSS | step d | step g | step smn | step aux |")
+print("|---|---|---|---|---|---|---|---|")
+for line in sys.stdin:
+    name, r, k, c = line.rstrip("\n").split("\t")
+    r, p = json.loads(r), [json.loads(k), json.loads(c)]
+    best = lambda f: min(f(q) for q in p)
+    cell = lambda x, y, unit: f"{x / y:.2f} ({x:.3g} / {y:.3g} {unit})"
+    row = [cell(r["iteration_s"], best(lambda q: q["iteration_s"]), "s"), cell(r["infer_s"], best(lambda q: q["infer_s"]), "s"),
+           cell(r["peak_rss_mb"], best(lambda q: q["peak_rss_mb"]), "MB")]
+    row += [cell(r["steps_s"][s], best(lambda q: q["steps_s"][s]), "s") for s in ("d", "g", "smn", "aux")]
+    print(f"| {name} | " + " | ".join(row) + " |")
+'

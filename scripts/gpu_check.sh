@@ -82,6 +82,9 @@ fi
 step bench_b16 sh -c "\"$bin\" --device $dev bench ${paper[*]} ${b16[*]} > \"$out/bench_b16.json\""
 step bench_b1 sh -c "\"$bin\" --device $dev bench ${paper[*]} ${b1[*]} > \"$out/bench_b1.json\""
 step bench_smn_b1 sh -c "\"$bin\" --device $dev bench ${paper[*]} --overlay configs/ablations/only_smn.toml ${b1[*]} > \"$out/bench_smn_b1.json\""
+# The same two benches with bf16 forward passes (train.precision; fp32 weights).
+step bench_b16_bf16 sh -c "\"$bin\" --device $dev bench ${paper[*]} ${b16[*]} --set train.precision=bf16 > \"$out/bench_b16_bf16.json\""
+step bench_b1_bf16 sh -c "\"$bin\" --device $dev bench ${paper[*]} ${b1[*]} --set train.precision=bf16 > \"$out/bench_b1_bf16.json\""
 rm -rf "$out/run"
 step train "$bin" --device "$dev" train "${run[@]}" --out "$out/run" --quiet
 step resume "$bin" --device "$dev" train --resume "$out/run" --set train.iterations=$more --quiet
@@ -112,9 +115,9 @@ import json, os, sys
 out, mode = sys.argv[1], sys.argv[2]
 load = lambda n: json.load(open(f"{out}/{n}.json")) if os.path.exists(f"{out}/{n}.json") else None
 steps = [json.loads(l) for l in open(f"{out}/steps.jsonl")]
-b16, b1, smn, pt16, pt1 = (load(n) for n in ["bench_b16", "bench_b1", "bench_smn_b1", "pytorch_b16", "pytorch_b1"])
-json.dump({"mode": mode, "steps": steps, "bench_b16": b16, "bench_b1": b1, "bench_smn_b1": smn,
-           "pytorch_b16": pt16, "pytorch_b1": pt1}, open(f"{out}/gpu_check.json", "w"), indent=1)
+names = ["bench_b16", "bench_b1", "bench_smn_b1", "bench_b16_bf16", "bench_b1_bf16", "pytorch_b16", "pytorch_b1"]
+b16, b1, smn, b16h, b1h, pt16, pt1 = (load(n) for n in names)
+json.dump({"mode": mode, "steps": steps, **{n: load(n) for n in names}}, open(f"{out}/gpu_check.json", "w"), indent=1)
 ms = lambda s: f"{1000 * s:.1f} ms"
 rows = ["| measure | xstereo | PyTorch eager | ratio |", "|---|---|---|---|"]
 def row(name, x, p, f=ms):
@@ -125,6 +128,8 @@ for k in ["d", "g", "smn", "aux"]:
 row(f"iteration, batch 1", b1["iteration_s"], pt1 and pt1["iteration_s"])
 row("inference, full method (STN x2 + SMN), batch 1", b1["infer_s"], pt1 and pt1["infer_s"])
 row("inference, SMN alone, batch 1", smn["infer_s"], None)
+rows.append(f"| iteration, batch {b16['batch']}, bf16 (ratio: fp32 / bf16 = speed-up) | {ms(b16h['iteration_s'])} | | {b16['iteration_s'] / b16h['iteration_s']:.2f}x |")
+rows.append(f"| inference, full method, batch 1, bf16 (speed-up) | {ms(b1h['infer_s'])} | | {b1['infer_s'] / b1h['infer_s']:.2f}x |")
 mib = lambda v: "-" if v is None else f"{v:.0f} MiB"
 rows.append(f"| peak GPU memory, batch {b16['batch']} | {mib(b16.get('peak_gpu_mib'))} | {mib(pt16 and pt16.get('peak_gpu_mib'))} | |")
 rows.append(f"| peak GPU memory, batch 1 | {mib(b1.get('peak_gpu_mib'))} | {mib(pt1 and pt1.get('peak_gpu_mib'))} | |")

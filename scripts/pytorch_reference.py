@@ -3,7 +3,20 @@
 
 The same networks (F-cycleGAN with 4+4 residual blocks, 70x70 PatchGAN, DispNetS), the same losses
 and the same four steps, each on its own torch.optim.Adam, at a width multiplier. It prints one JSON
-line with the keys of `xstereo bench`. Run it with the PyTorch that libtorch comes from:
+line with the keys of `xstereo bench`. Written as the leanest plain eager code a PyTorch user would
+write for this iteration, so that a ratio against it means something:
+- one GAN forward (translations, cycles, reconstructions) serves steps 1 and 2; step 1 sees only
+  detached fakes, and step 2 freezes the discriminators (requires_grad off) instead of recording them;
+- step 3 translates under torch.no_grad() (the SMN sees detached translations); step 4 either keeps
+  that pass's graph (`--step4 keep`: the translations are then computed with a graph in step 3, the
+  order xstereo uses) or recomputes the translations with a graph (`--step4 recompute`, the default:
+  one more STN forward, and no STN graph alive while the SMN runs its forward and backward);
+- in-place ReLU / LeakyReLU wherever autograd allows it (after convolutions and instance norms, whose
+  backward does not need their output);
+- zero_grad(set_to_none=True) (PyTorch 2's default), inference under torch.inference_mode();
+- `--precision bf16`: torch.autocast(bfloat16) around the networks, outputs cast to fp32 for the losses
+  (what xstereo's `train.precision = "bf16"` does).
+Run it with the PyTorch that libtorch comes from:
 
     $(scripts/libtorch.sh)/../../../../bin/python scripts/pytorch_reference.py --width 0.25 --size 128x128 --batch 4
 """
@@ -31,7 +44,7 @@ class Res(nn.Module):
         s.c1, s.c2 = nn.Conv2d(c, c, 3), nn.Conv2d(c, c, 3)
 
     def forward(s, x):
-        y = Fn.relu(inorm(s.c1(Fn.pad(x, (1, 1, 1, 1), "reflect"))))
+        y = Fn.relu(inorm(s.c1(Fn.pad(x, (1, 1, 1, 1), "reflect"))), inplace=True)
         return x + inorm(s.c2(Fn.pad(y, (1, 1, 1, 1), "reflect")))
 
 
@@ -43,24 +56,31 @@ class Enc(nn.Module):
         s.res = nn.Sequential(*[Res(c) for _ in range(n)])
 
     def forward(s, x):
-        y = Fn.relu(inorm(s.c1(Fn.pad(x, (3, 3, 3, 3), "reflect"))))
-        y = Fn.relu(inorm(s.d1(y)))
-        return s.res(Fn.relu(inorm(s.d2(y))))
+        y = Fn.relu(inorm(s.c1(Fn.pad(x, (3, 3, 3, 3), "reflect"))), inplace=True)
+        y = Fn.relu(inorm(s.d1(y)), inplace=True)
+        return s.res(Fn.relu(inorm(s.d2(y)), inplace=True))
+
+
+def up_layer(cin, cout, how):
+    """x2 upsampling: transposed 3x3 (CycleGAN's) or nearest x2 + conv 3x3 (`model.stn_upsample`)."""
+    if how == "transpose":
+        return nn.ConvTranspose2d(cin, cout, 3, 2, 1, output_padding=1)
+    return nn.Sequential(nn.Upsample(scale_factor=2, mode="nearest"), nn.Conv2d(cin, cout, 3, 1, 1))
 
 
 class Dec(nn.Module):
-    def __init__(s, w, n):
+    def __init__(s, w, n, up="transpose", out_ch=3):
         super().__init__()
         a, b, c = ch(64, w), ch(128, w), ch(256, w)
         s.res = nn.Sequential(*[Res(c) for _ in range(n)])
-        s.u1 = nn.ConvTranspose2d(c, b, 3, 2, 1, output_padding=1)
-        s.u2 = nn.ConvTranspose2d(b, a, 3, 2, 1, output_padding=1)
-        s.out = nn.Conv2d(a, 3, 7)
+        s.u1, s.u2 = up_layer(c, b, up), up_layer(b, a, up)
+        s.out = nn.Conv2d(a, out_ch, 7)
 
     def forward(s, x):
-        y = Fn.relu(inorm(s.u1(s.res(x))))
-        y = Fn.relu(inorm(s.u2(y)))
-        return torch.tanh(s.out(Fn.pad(y, (3, 3, 3, 3), "reflect")))
+        y = Fn.relu(inorm(s.u1(s.res(x))), inplace=True)
+        y = Fn.relu(inorm(s.u2(y)), inplace=True)
+        img = torch.tanh(s.out(Fn.pad(y, (3, 3, 3, 3), "reflect"))).float()
+        return img.expand(-1, 3, -1, -1) if img.shape[1] == 1 else img
 
 
 class PatchGan(nn.Module):
@@ -71,10 +91,10 @@ class PatchGan(nn.Module):
         s.out = nn.Conv2d(d, 1, 4, 1, 1)
 
     def forward(s, x):
-        y = Fn.leaky_relu(s.l[0](x), 0.2)
+        y = Fn.leaky_relu(s.l[0](x), 0.2, inplace=True)
         for l in s.l[1:]:
-            y = Fn.leaky_relu(inorm(l(y)), 0.2)
-        return s.out(y)
+            y = Fn.leaky_relu(inorm(l(y)), 0.2, inplace=True)
+        return s.out(y).float()
 
 
 class DispNet(nn.Module):
@@ -105,18 +125,18 @@ class DispNet(nn.Module):
         f = []
         y = x
         for c in s.enc:
-            y = Fn.leaky_relu(c(y), 0.1)
+            y = Fn.leaky_relu(c(y), 0.1, inplace=True)
             f.append(y)
         skips = [f[7], f[5], f[3], f[1], f[0]]
         raw = s.pr6(y)
         outs = []
         for i in range(5):
-            u = Fn.leaky_relu(s.up[i](y), 0.1)
+            u = Fn.leaky_relu(s.up[i](y), 0.1, inplace=True)
             r = Fn.interpolate(raw, size=u.shape[2:], mode="bilinear", align_corners=False)
-            y = Fn.leaky_relu(s.ic[i](torch.cat([u, r, skips[i]], 1)), 0.1)
+            y = Fn.leaky_relu(s.ic[i](torch.cat([u, r, skips[i]], 1)), 0.1, inplace=True)
             raw = s.pr[i](y)
             outs.append(raw)
-        return [torch.clamp(r * s.eta, 0, 1) for r in reversed(outs[1:])]
+        return [torch.clamp(r.float() * s.eta, 0, 1) for r in reversed(outs[1:])]
 
 
 def warp(img, d, sign):
@@ -199,6 +219,11 @@ def main():
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--pool", type=int, default=50)
     ap.add_argument("--device", default="cpu", help="cpu or cuda (timings synchronise the GPU)")
+    ap.add_argument("--step4", choices=["keep", "recompute"], default="recompute",
+                    help="step 4's translations: the graph of step 3's pass, or a new pass with a graph")
+    ap.add_argument("--precision", choices=["fp32", "bf16"], default="fp32")
+    ap.add_argument("--upsample", choices=["transpose", "resize"], default="transpose", help="model.stn_upsample")
+    ap.add_argument("--grey-nir", action="store_true", help="model.grey_nir: G_B outputs one channel, replicated")
     a = ap.parse_args()
     dev = torch.device(a.device)
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
@@ -209,7 +234,7 @@ def main():
     w, h = map(int, a.size.split("x"))
     sw = a.smn_width if a.smn_width is not None else a.width
     torch.manual_seed(0)
-    F, GA, GB = Enc(a.width, 4), Dec(a.width, 4), Dec(a.width, 4)
+    F, GA, GB = Enc(a.width, 4), Dec(a.width, 4, a.upsample), Dec(a.width, 4, a.upsample, 1 if a.grey_nir else 3)
     DA, DB = PatchGan(a.width), PatchGan(a.width)
     for m in (F, GA, GB, DA, DB):
         m.apply(gauss)
@@ -225,6 +250,8 @@ def main():
     flip = lambda x: torch.where(torch.rand(x.shape[0], 1, 1, 1, device=x.device) < 0.5, x.flip(3), x)
     unit = lambda x: (x + 1) * 0.5
     times, steps = [], [[], [], [], []]
+    cast = torch.autocast(dev.type, dtype=torch.bfloat16, enabled=a.precision == "bf16")
+    disc = list(DA.parameters()) + list(DB.parameters())
     for it in range(a.warmup + a.iters):
         A = torch.rand(a.batch, 3, h, w, device=dev) * 2 - 1
         B = torch.rand(a.batch, 3, h, w, device=dev) * 2 - 1
@@ -232,39 +259,55 @@ def main():
         t0 = time.perf_counter()
         tt = t0
         ai, bi = flip(A), flip(B)
-        xa, xb = F(ai), F(bi)
-        fb, fa = GB(xa), GA(xb)
-        ca, cb = GA(F(fb)), GB(F(fa))
-        ra, rb = GA(xa), GB(xb)
+        with cast:
+            xa, xb = F(ai), F(bi)
+            fb, fa = GB(xa), GA(xb)
+            ca, cb = GA(F(fb)), GB(F(fa))
+            ra, rb = GA(xa), GB(xb)
         # Step 1
-        opt_d.zero_grad()
-        la = 0.5 * ((DA(ai) - 1) ** 2).mean() + 0.5 * (DA(pa.query(fa.detach())) ** 2).mean()
-        lb = 0.5 * ((DB(bi) - 1) ** 2).mean() + 0.5 * (DB(pb.query(fb.detach())) ** 2).mean()
+        opt_d.zero_grad(set_to_none=True)
+        with cast:
+            sa, sfa = DA(ai), DA(pa.query(fa.detach()))
+            sb, sfb = DB(bi), DB(pb.query(fb.detach()))
+        la = 0.5 * ((sa - 1) ** 2).mean() + 0.5 * (sfa**2).mean()
+        lb = 0.5 * ((sb - 1) ** 2).mean() + 0.5 * (sfb**2).mean()
         (la + lb).backward()
         opt_d.step()
         sync(); t1 = time.perf_counter(); s1 = t1 - tt; tt = t1
         # Step 2
-        for p in list(DA.parameters()) + list(DB.parameters()):
+        for p in disc:
             p.requires_grad_(False)
-        opt_g.zero_grad()
-        adv = ((DA(fa) - 1) ** 2).mean() + ((DB(fb) - 1) ** 2).mean()
+        opt_g.zero_grad(set_to_none=True)
+        with cast:
+            adv = ((DA(fa) - 1) ** 2).mean() + ((DB(fb) - 1) ** 2).mean()
         lg = adv + 10 * ((ca - ai).abs().mean() + (cb - bi).abs().mean()) + 5 * ((ra - ai).abs().mean() + (rb - bi).abs().mean())
         lg.backward()
         opt_g.step()
-        for p in list(DA.parameters()) + list(DB.parameters()):
+        for p in disc:
             p.requires_grad_(True)
+        del xa, xb, fb, fa, ca, cb, ra, rb, lg, adv
         sync(); t1 = time.perf_counter(); s2 = t1 - tt; tt = t1
-        # Step 3 (graph kept for step 4, as xstereo does)
-        fbl, far = GB(F(A)), GA(F(B))
-        opt_s.zero_grad()
+        # Step 3
+        translate = lambda: (GB(F(A)), GA(F(B)))
+        with cast:
+            if a.step4 == "keep":
+                fbl, far = translate()
+            else:
+                with torch.no_grad():
+                    fbl, far = translate()
+        opt_s.zero_grad(set_to_none=True)
         x = torch.cat([inorm(torch.cat([A, fbl.detach()], 1)), inorm(torch.cat([far.detach(), B], 1))], 1)
-        disp = S(x)
+        with cast:
+            disp = S(x)
         ls = smn_loss(disp, unit(fbl.detach()), unit(B))
         ls.backward()
         opt_s.step()
         sync(); t1 = time.perf_counter(); s3 = t1 - tt; tt = t1
         # Step 4
-        opt_x.zero_grad()
+        if a.step4 == "recompute":
+            with cast:
+                fbl, far = translate()
+        opt_x.zero_grad(set_to_none=True)
         up = lambda d: Fn.interpolate(d.detach(), size=(h, w), mode="bilinear", align_corners=False) * w
         dl, dr = up(disp[0][:, 0:1]), up(disp[0][:, 1:2])
         wr, ml = warp(B, dl, -1)
@@ -280,10 +323,12 @@ def main():
     A1 = torch.rand(1, 3, h, w, device=dev) * 2 - 1
     B1 = torch.rand(1, 3, h, w, device=dev) * 2 - 1
     inf = []
-    with torch.no_grad():
+    with torch.inference_mode(), cast:
         for it in range(a.warmup + max(3, a.iters)):
             t0 = time.perf_counter()
-            x = torch.cat([inorm(torch.cat([A1, GB(F(A1))], 1)), inorm(torch.cat([GA(F(B1)), B1], 1))], 1)
+            n = A1.shape[0]
+            xab = F(torch.cat([A1, B1], 0))  # both views through F in one batch, as xstereo
+            x = torch.cat([inorm(torch.cat([A1, GB(xab[:n])], 1)), inorm(torch.cat([GA(xab[n:]), B1], 1))], 1)
             d = Fn.interpolate(S(x)[0][:, 0:1], size=(h, w), mode="bilinear", align_corners=False) * w
             d.cpu()
             if it >= a.warmup:
@@ -295,6 +340,7 @@ def main():
         "infer_s": med(inf), "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "peak_gpu_mib": torch.cuda.max_memory_reserved() / 2**20 if dev.type == "cuda" else None,
         "size": f"{w}x{h}", "batch": a.batch, "threads": torch.get_num_threads(), "device": a.device, "iters": a.iters,
+        "step4": a.step4, "precision": a.precision, "upsample": a.upsample, "grey_nir": a.grey_nir,
     }))
 
 

@@ -52,6 +52,26 @@ pub enum Supervision {
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// Everything in fp32.
+    Fp32,
+    /// Forward passes in bfloat16 (inputs and weights cast at each network's entry, as autocast), with
+    /// fp32 weights, gradients, Adam moments and loss terms.
+    Bf16,
+}
+
+impl Precision {
+    /// The kind the networks' layers compute in.
+    pub fn kind(self) -> tch::Kind {
+        match self {
+            Precision::Fp32 => tch::Kind::Float,
+            Precision::Bf16 => tch::Kind::BFloat16,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
 pub enum DataFormat {
     /// Procedural cross-spectral scenes made on the fly from a seed (the embedded default).
     Procedural,
@@ -209,6 +229,8 @@ pub struct TrainConfig {
     pub keep_checkpoints: usize,
     /// Validate every this many iterations (and at the end) when `data.val` is set; 0: at the end only.
     pub val_every: u64,
+    /// The networks' compute precision (`fp32`, or `bf16` forward passes with fp32 master weights).
+    pub precision: Precision,
 }
 
 impl Default for TrainConfig {
@@ -232,6 +254,7 @@ impl Default for TrainConfig {
             checkpoint_every: 1000,
             keep_checkpoints: 3,
             val_every: 0,
+            precision: Precision::Fp32,
         }
     }
 }

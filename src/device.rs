@@ -3,7 +3,6 @@
 use anyhow::{bail, Result};
 use tch::Device;
 
-/// Parses a device name; `auto` is CUDA:0 where libtorch sees a GPU, else the CPU.
 /// Settings for speed on `device`: on CUDA, cuDNN autotuning (the networks always see one input size,
 /// so the search runs once per shape). TF32 for cuDNN convolutions is libtorch's default already, and
 /// the networks have no matrix products outside convolutions.
@@ -16,6 +15,25 @@ pub fn tune_for(device: Device) {
 /// The libtorch this build is pinned to (`scripts/libtorch.sh` installs it; checkpoints record it).
 pub const LIBTORCH_VERSION: &str = "2.11.0";
 
+/// Peak resident memory of this process in MB since it started or since the last `reset_peak_rss`
+/// (Linux's VmHWM); NaN where /proc is not there.
+pub fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map(|kb| kb / 1024.0)
+        .unwrap_or(f64::NAN)
+}
+
+/// Restarts the peak `peak_rss_mb` reports at the current resident memory (Linux: "5" written to
+/// /proc/self/clear_refs); false where that cannot be done.
+pub fn reset_peak_rss() -> bool {
+    std::fs::write("/proc/self/clear_refs", "5").is_ok()
+}
+
+/// Parses a device name; `auto` is CUDA:0 where libtorch sees a GPU, else the CPU.
 pub fn parse_device(name: &str) -> Result<Device> {
     let name = name.trim().to_ascii_lowercase();
     let dev = match name.as_str() {

@@ -4,7 +4,7 @@
 //! image's size and convert it to pixels of that image.
 
 use crate::checkpoint;
-use crate::config::Config;
+use crate::config::{Config, Precision};
 use crate::data::RawPair;
 use crate::io::{Image, Pfm};
 use crate::models::Networks;
@@ -20,14 +20,22 @@ pub struct Model {
 }
 
 impl Model {
-    /// Loads `dir`: a checkpoint folder, or a run folder (its newest checkpoint).
+    /// Loads `dir`: a checkpoint folder, or a run folder (its newest checkpoint). The model computes in
+    /// fp32 whatever precision trained it (`set_precision` asks for another).
     pub fn load(dir: &Path, device: Device) -> Result<Model> {
         let ckpt = checkpoint::resolve(dir)?;
-        let cfg = checkpoint::read_config(&ckpt)?;
+        let mut cfg = checkpoint::read_config(&ckpt)?;
+        cfg.train.precision = Precision::Fp32;
         crate::device::tune_for(device);
         let nets = Networks::new(&cfg, device);
         checkpoint::load_networks(&nets, &ckpt)?;
         Ok(Model { cfg, nets, device, checkpoint: ckpt })
+    }
+
+    /// The kind the networks compute in (`infer --precision`); the weights stay as loaded.
+    pub fn set_precision(&mut self, p: Precision) {
+        self.cfg.train.precision = p;
+        self.nets.set_precision(p);
     }
 
     /// Size the networks run at (data.width x data.height; the SMN is fully convolutional).

@@ -4,7 +4,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
-use xstereo::config::{Config, DataFormat, Spectrum};
+use xstereo::config::{Config, DataFormat, Precision, Spectrum};
 use xstereo::{ablate, bench, data, device, draw, eval, infer, io, outputs, run, simulate, summary};
 
 #[derive(Parser)]
@@ -129,6 +129,10 @@ struct InferArgs {
     /// below then names a suffix: `--depth depth.pfm` writes <name>.depth.pfm).
     #[arg(long)]
     out_dir: Option<PathBuf>,
+    /// Compute precision (fp32 whatever the model was trained in; bf16 casts each network's input and
+    /// weights, as train.precision).
+    #[arg(long, value_enum, ignore_case = true, default_value = "fp32")]
+    precision: Precision,
     #[command(flatten)]
     extra: Box<OutputArgs>,
 }
@@ -516,7 +520,8 @@ fn train(g: &Global, a: TrainArgs) -> Result<()> {
 }
 
 fn infer_cmd(g: &Global, a: InferArgs) -> Result<()> {
-    let model = infer::Model::load(&a.checkpoint, device_of(g)?)?;
+    let mut model = infer::Model::load(&a.checkpoint, device_of(g)?)?;
+    model.set_precision(a.precision);
     tracing::info!("checkpoint {}", model.checkpoint.display());
     if let (Some(l), Some(r)) = (&a.left, &a.right) {
         let out = a.output.context("infer LEFT RIGHT needs -o OUT.pfm")?;

@@ -36,6 +36,9 @@ pub struct StepReport {
     pub losses: Vec<(&'static str, Tensor)>,
     /// Seconds of steps 1..4 (0 for a step that did not run).
     pub step_s: [f64; 4],
+    /// Peak resident memory (MB) during each of steps 1..4, where `sync_timing` asks for it (0 for a
+    /// step that did not run or was not measured; step 1 includes the GAN forward pass).
+    pub step_peak_mb: [f64; 4],
 }
 
 /// The STN's outputs for steps 1-2 and the (flipped) inputs they came from.
@@ -179,15 +182,27 @@ impl Trainer {
         self.gan.as_ref().is_some_and(|g| g.opt_aux.is_some())
     }
 
-    fn lap(&self, t0: &mut Instant) -> f64 {
+    /// The start of a step's timing (and, under `sync_timing`, of its peak memory).
+    fn lap_start(&self) -> Instant {
+        if self.sync_timing {
+            crate::device::reset_peak_rss();
+        }
+        Instant::now()
+    }
+
+    /// Seconds since `t0`, and under `sync_timing` (the device synchronised first) the peak resident
+    /// memory since then in MB; restarts both.
+    fn lap(&self, t0: &mut Instant) -> (f64, f64) {
+        let mut peak = 0.0;
         if self.sync_timing {
             if let Device::Cuda(i) = self.device {
                 tch::Cuda::synchronize(i as i64);
             }
+            peak = crate::device::peak_rss_mb();
         }
         let s = t0.elapsed().as_secs_f64();
-        *t0 = Instant::now();
-        s
+        *t0 = self.lap_start();
+        (s, peak)
     }
 
     /// The SMN's input for left VIS `a` and right NIR `b` (both [-1, 1], 3 channels), given the
@@ -219,20 +234,20 @@ impl Trainer {
     /// Its loss terms join `pending` (read back by `flush`); the report keeps them too.
     pub fn train_step(&mut self, a: &Tensor, b: &Tensor, warmup: bool) -> Result<StepReport> {
         let mut rep = StepReport::default();
-        let mut t0 = Instant::now();
+        let mut t0 = self.lap_start();
         let gan = self.gan_forward(a, b);
         if let Some(pass) = &gan {
             self.step_discriminators(pass, &mut rep)?;
-            rep.step_s[0] = self.lap(&mut t0);
+            (rep.step_s[0], rep.step_peak_mb[0]) = self.lap(&mut t0);
             self.step_translators(pass, &mut rep)?;
-            rep.step_s[1] = self.lap(&mut t0);
+            (rep.step_s[1], rep.step_peak_mb[1]) = self.lap(&mut t0);
         }
         if gan.is_none() || !warmup {
             let smn = self.step_smn(a, b, &mut rep)?;
-            rep.step_s[2] = self.lap(&mut t0);
+            (rep.step_s[2], rep.step_peak_mb[2]) = self.lap(&mut t0);
             if self.has_aux() {
                 self.step_aux(a, b, &smn, &mut rep)?;
-                rep.step_s[3] = self.lap(&mut t0);
+                (rep.step_s[3], rep.step_peak_mb[3]) = self.lap(&mut t0);
             }
         }
         let step = self.step;

@@ -230,6 +230,14 @@ impl Validator {
                 self.mean_supervision_ratio(cfg, self.procedural.iter().map(|s| &s.nir)),
             ));
             out.push(("sup_nir_ratio_grey".into(), self.mean_supervision_ratio(cfg, &greys)));
+            // The best per-pixel colour map (a cubic fitted to these scenes' own true NIR): what a
+            // translator that only recolours can reach.
+            let fit = NirModel::fit(self.procedural.iter().map(|s| (&s.vis, &s.nir)))?;
+            let fits: Vec<Image> = self.procedural.iter().map(|s| fit.render(&s.vis)).collect();
+            let (l1, ssim) =
+                score_views(fits.iter().zip(&self.procedural).map(|(f, s)| (f, &s.nir)), |f| Ok(f.clone()))?;
+            out.extend([("trans_proc_l1_colourmap".into(), l1), ("trans_proc_ssim_colourmap".into(), ssim)]);
+            out.push(("sup_nir_ratio_colourmap".into(), self.mean_supervision_ratio(cfg, &fits)));
         }
         Ok(out)
     }

@@ -141,12 +141,10 @@ fn the_translator_learns_a_fake_nir_closer_to_the_true_nir_than_grey() {
     assert!(after < grey, "the fake NIR ({after:.3}) is not closer to the true NIR than grey ({grey:.3})");
 }
 
-#[test]
-fn the_smn_learns_a_varying_disparity_field_better_than_the_oracle_constant() {
-    let _g = RNG.lock().unwrap_or_else(|e| e.into_inner());
-    // Same-spectrum procedural scenes (several objects in front of a slanted plane), 64x64, Only SMN:
-    // after a fixed budget its EPE on unseen scenes must fall well below that of each scene's mean true
-    // disparity, the best a model that does not match can do.
+/// Only SMN on same-spectrum procedural scenes (several objects in front of a slanted plane), 64x64,
+/// trained 300 steps under the tiny preset plus `extra`: (validation EPE untrained, after, the oracle
+/// constant's) on 8 unseen scenes.
+fn varying_field_epe(extra: &[&str]) -> (f64, f64, f64) {
     let cfg = tiny_with(
         &[
             ONLY_SMN,
@@ -158,6 +156,7 @@ fn the_smn_learns_a_varying_disparity_field_better_than_the_oracle_constant() {
                 "data.val_count=8",
                 "data.val_seed=321",
             ],
+            extra,
         ]
         .concat(),
     );
@@ -182,9 +181,27 @@ fn the_smn_learns_a_varying_disparity_field_better_than_the_oracle_constant() {
         let b = Tensor::cat(&pick.iter().map(|p| p.1.shallow_clone()).collect::<Vec<_>>(), 0);
         t.train_step(&a, &b, false).unwrap();
     }
-    let after = epe(&t);
+    (before, epe(&t), oracle)
+}
+
+#[test]
+fn the_smn_learns_a_varying_disparity_field_better_than_the_oracle_constant() {
+    let _g = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    // After a fixed budget the EPE on unseen scenes must fall well below that of each scene's mean true
+    // disparity, the best a model that does not match can do.
+    let (before, after, oracle) = varying_field_epe(&[]);
     eprintln!("validation EPE: untrained {before:.3}, after 300 steps {after:.3}, oracle constant {oracle:.3}");
     // Measured: 2.12 -> 1.53 px against the oracle's 1.84 px.
     assert!(after < oracle, "EPE {after:.3} px is not below the oracle constant's {oracle:.3} px: not matching");
     assert!(after < 0.8 * before, "EPE {before:.3} -> {after:.3} px: not well below the untrained network's");
+}
+
+#[test]
+fn bf16_training_learns_the_varying_field_as_fp32_does() {
+    let _g = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    // The same run in bf16 (forward passes in bfloat16, fp32 weights and Adam moments).
+    let (before, after, oracle) = varying_field_epe(&["train.precision=\"bf16\""]);
+    eprintln!("bf16 validation EPE: untrained {before:.3}, after 300 steps {after:.3}, oracle constant {oracle:.3}");
+    assert!(after < oracle, "bf16: EPE {after:.3} px is not below the oracle constant's {oracle:.3} px");
+    assert!(after < 0.8 * before, "bf16: EPE {before:.3} -> {after:.3} px: not well below the untrained network's");
 }

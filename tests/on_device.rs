@@ -1,6 +1,7 @@
 //! The CUDA-relevant checks, on the device $XSTEREO_TEST_DEVICE names (default auto: CUDA where there is
 //! one, else the CPU, where the same logic runs): training steps with the host read-back once per flush,
-//! and checkpoints that travel between the device and the CPU both ways with the same predictions.
+//! checkpoints that travel between the device and the CPU both ways with the same predictions, and bf16
+//! training steps (`train.precision`).
 //! `scripts/gpu_check.sh` runs this file on a GPU machine.
 
 mod common;
@@ -60,4 +61,22 @@ fn training_on_the_test_device_then_its_checkpoint_predicts_the_same_on_the_cpu_
     let again = back.predict(cfg.model.smn_input, &a, &b).left(0);
     assert!(max_abs_diff(&again, &on_cpu) <= tol, "CPU -> device: {}", max_abs_diff(&again, &on_cpu));
     assert_eq!(again.kind(), Kind::Float, "checkpoints stay fp32");
+}
+
+#[test]
+fn bf16_training_steps_on_the_test_device_stay_finite_and_fp32_weighted() {
+    let dev = test_device();
+    let cfg = tiny_with(&["train.precision=\"bf16\""]);
+    let mut t = Trainer::new(&cfg, dev, 4);
+    let (a, b) = batch(dev);
+    t.train_step(&a, &b, true).unwrap();
+    for _ in 0..2 {
+        t.train_step(&a, &b, false).unwrap();
+    }
+    let last = t.flush().unwrap();
+    assert!(last.iter().all(|(_, v)| v.is_finite()), "{last:?}");
+    for (_, vs) in t.nets.groups() {
+        assert!(vs.variables().values().all(|v| v.kind() == Kind::Float), "weights stay fp32 under bf16");
+    }
+    assert_eq!(t.predict(&a, &b).left(0).kind(), Kind::Float, "disparities come out in fp32");
 }

@@ -1,7 +1,8 @@
 //! `xstereo bench`: what a training iteration and an inference cost on this machine. The median
 //! seconds of each of the four steps and of a whole iteration (after warm-up iterations), the latency
 //! of one inference pair (translator + SMN + upsampling, as `infer` runs it), the time the trainer
-//! waited for data, the peak resident memory and, on CUDA, the peak GPU memory of this process
+//! waited for data, the peak resident memory (of the whole run, of each step and of inference, so that
+//! the step that sets the peak is known) and, on CUDA, the peak GPU memory of this process
 //! (sampled with `nvidia-smi` every 20 ms; tch exposes no allocator statistics), as one JSON line.
 //! `--what losses` times the warper and the SMN loss alone, forward and backward.
 
@@ -34,16 +35,7 @@ fn median(v: &mut [f64]) -> f64 {
     }
 }
 
-/// Peak resident set size of this process in MiB (Linux `VmHWM`), or NaN where unknown.
-pub fn peak_rss_mb() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
-        })
-        .map(|kb| kb / 1024.0)
-        .unwrap_or(f64::NAN)
-}
+pub use crate::device::peak_rss_mb;
 
 /// GPU memory (MiB) used by process `pid` as `nvidia-smi` reports it, or None without one.
 fn gpu_used_mib(pid: u32) -> Option<u64> {
@@ -120,6 +112,9 @@ pub fn bench_train(
     trainer.sync_timing = true;
     let (mut it_s, mut steps): (Vec<f64>, [Vec<f64>; 4]) = (vec![], Default::default());
     let mut wait_s = vec![];
+    // The peak resident memory of each step over all iterations (warm-up included: the peak is what
+    // the machine must have); the trainer restarts the peak at each step boundary.
+    let mut step_peak = [0.0f64; 4];
     for i in 0..warm + iters {
         let waited0 = loader.waited;
         let t0 = Instant::now();
@@ -128,6 +123,9 @@ pub fn bench_train(
         let rep = trainer.train_step(&a, &b, false)?;
         sync(device);
         trainer.flush()?;
+        for (k, p) in rep.step_peak_mb.iter().enumerate() {
+            step_peak[k] = step_peak[k].max(*p);
+        }
         if i >= warm {
             it_s.push(t0.elapsed().as_secs_f64());
             wait_s.push((loader.waited - waited0).as_secs_f64());
@@ -142,6 +140,7 @@ pub fn bench_train(
     let a = Tensor::rand([1, 3, rh, rw], (Kind::Float, device)) * 2.0 - 1.0;
     let b = Tensor::rand([1, 3, rh, rw], (Kind::Float, device)) * 2.0 - 1.0;
     let mut inf = vec![];
+    crate::device::reset_peak_rss();
     for i in 0..warm + iters.max(3) {
         let t0 = Instant::now();
         let d = predict(&trainer.nets, cfg, &a, &b);
@@ -151,17 +150,22 @@ pub fn bench_train(
             inf.push(t0.elapsed().as_secs_f64());
         }
     }
+    let infer_peak = peak_rss_mb();
     let names = ["d", "g", "smn", "aux"];
-    let mut steps_obj = serde_json::Map::new();
+    let (mut steps_obj, mut peaks_obj) = (serde_json::Map::new(), serde_json::Map::new());
     for k in 0..4 {
         steps_obj.insert(names[k].into(), serde_json::json!(median(&mut steps[k])));
+        peaks_obj.insert(names[k].into(), serde_json::json!(step_peak[k]));
     }
+    let peak = step_peak.iter().fold(infer_peak, |m, p| m.max(*p));
     Ok(serde_json::json!({
         "iteration_s": median(&mut it_s),
         "steps_s": steps_obj,
         "infer_s": median(&mut inf),
         "data_wait_s": median(&mut wait_s),
-        "peak_rss_mb": peak_rss_mb(),
+        "peak_rss_mb": peak,
+        "steps_peak_rss_mb": peaks_obj,
+        "infer_peak_rss_mb": infer_peak,
         "peak_gpu_mib": gpu.finish(),
         "size": format!("{w}x{h}"),
         "batch": cfg.train.batch,
@@ -169,6 +173,7 @@ pub fn bench_train(
         "device": device_name(device),
         "iters": iters,
         "translator": cfg.model.translator,
+        "precision": cfg.train.precision,
     }))
 }
 

@@ -72,9 +72,40 @@ impl NirModel {
         Ok(NirModel { coefficients: c })
     }
 
-    /// NIR intensity of one pixel.
-    pub fn apply(&self, r: f64, g: f64, b: f64) -> f64 {
-        let t = [
+    /// The least-squares cubic model of `(rgb, nir)` pairs of images (3 and 1 channels, same size),
+    /// over all their pixels; a tiny ridge keeps the normal equations solvable on narrow colour ranges.
+    /// With the true NIR of a scene this is the best any per-pixel colour map can do (an oracle).
+    pub fn fit<'a>(pairs: impl IntoIterator<Item = (&'a Image, &'a Image)>) -> Result<NirModel> {
+        let (mut ata, mut atb) = ([[0.0f64; 20]; 20], [0.0f64; 20]);
+        for (rgb, nir) in pairs {
+            let (rgb, nir) = (rgb.to_rgb(), nir.to_grey());
+            if (rgb.w, rgb.h) != (nir.w, nir.h) {
+                bail!("NIR fit: RGB {}x{} against NIR {}x{}", rgb.w, rgb.h, nir.w, nir.h);
+            }
+            let n = rgb.w * rgb.h;
+            for i in 0..n {
+                let t = Self::terms(rgb.data[i] as f64, rgb.data[n + i] as f64, rgb.data[2 * n + i] as f64);
+                for j in 0..20 {
+                    atb[j] += t[j] * nir.data[i] as f64;
+                    for k in 0..20 {
+                        ata[j][k] += t[j] * t[k];
+                    }
+                }
+            }
+        }
+        let scale = (0..20).map(|j| ata[j][j]).fold(0.0, f64::max);
+        if scale == 0.0 {
+            bail!("NIR fit: no pixels");
+        }
+        for (j, row) in ata.iter_mut().enumerate() {
+            row[j] += 1e-9 * scale;
+        }
+        Ok(NirModel { coefficients: solve(ata, atb) })
+    }
+
+    /// The monomials of `TERMS` at one pixel.
+    fn terms(r: f64, g: f64, b: f64) -> [f64; 20] {
+        [
             1.0,
             r,
             g,
@@ -95,7 +126,12 @@ impl NirModel {
             g * g * b,
             b * b * r,
             b * b * g,
-        ];
+        ]
+    }
+
+    /// NIR intensity of one pixel.
+    pub fn apply(&self, r: f64, g: f64, b: f64) -> f64 {
+        let t = Self::terms(r, g, b);
         t.iter().zip(self.coefficients.iter()).map(|(t, c)| t * c).sum::<f64>().clamp(0.0, 1.0)
     }
 
@@ -108,5 +144,51 @@ impl NirModel {
             out.data[i] = self.apply(rgb.data[i] as f64, rgb.data[n + i] as f64, rgb.data[2 * n + i] as f64) as f32;
         }
         out
+    }
+}
+
+/// Solves the symmetric positive definite system `a x = b` by Gaussian elimination with partial pivoting.
+fn solve<const N: usize>(mut a: [[f64; N]; N], mut b: [f64; N]) -> [f64; N] {
+    for col in 0..N {
+        let p = (col..N).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs())).unwrap_or(col);
+        a.swap(col, p);
+        b.swap(col, p);
+        for row in col + 1..N {
+            let f = a[row][col] / a[col][col];
+            for k in col..N {
+                a[row][k] -= f * a[col][k];
+            }
+            b[row] -= f * b[col];
+        }
+    }
+    let mut x = [0.0; N];
+    for row in (0..N).rev() {
+        let s: f64 = (row + 1..N).map(|k| a[row][k] * x[k]).sum();
+        x[row] = (b[row] - s) / a[row][row];
+    }
+    x
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fit_recovers_a_cubic_from_its_own_rendering() {
+        let mut rgb = Image::new(3, 24, 24);
+        let mut rng = crate::rng::Rng::new(7);
+        for v in rgb.data.iter_mut() {
+            *v = rng.uniform() as f32;
+        }
+        // A model whose output stays inside [0, 1] on the unit cube, so the clamp never acts.
+        let mut truth = NirModel { coefficients: [0.0; 20] };
+        truth.coefficients[..4].copy_from_slice(&[0.1, 0.3, 0.2, 0.1]);
+        truth.coefficients[13] = 0.2;
+        let nir = truth.render(&rgb);
+        let fitted = NirModel::fit([(&rgb, &nir)]).unwrap();
+        let out = fitted.render(&rgb);
+        let worst = out.data.iter().zip(&nir.data).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-3, "worst pixel error {worst}");
+        assert!(NirModel::fit(std::iter::empty()).is_err());
     }
 }

@@ -2,17 +2,19 @@
 //! "The G network and D network followed [Zhu et al. 2017]"). C64 (no norm), C128, C256, C512 (stride 1),
 //! then a 1-channel map of per-patch scores; 4x4 kernels, padding 1, LeakyReLU 0.2, N(0, 0.02) init.
 
-use super::layers::{ch, gauss_conv, instance_norm, lrelu, NarrowConv};
+use super::layers::{ch, gauss_conv, instance_norm, lrelu, Conv, NarrowConv};
 use tch::nn::{self, Module};
-use tch::Tensor;
+use tch::{Kind, Tensor};
 
 #[derive(Debug)]
 pub struct PatchGan {
-    c64: nn::Conv2D,
-    c128: nn::Conv2D,
-    c256: nn::Conv2D,
-    c512: nn::Conv2D,
+    c64: Conv,
+    c128: Conv,
+    c256: Conv,
+    c512: Conv,
     out: NarrowConv,
+    /// The kind the layers compute in (`train.precision`); scores come out in fp32.
+    pub compute: Kind,
 }
 
 impl PatchGan {
@@ -24,16 +26,17 @@ impl PatchGan {
             c256: gauss_conv(&p / "c256", b, c, 4, 2, 1),
             c512: gauss_conv(&p / "c512", c, d, 4, 1, 1),
             out: NarrowConv::new(&p / "out", d, 1, 4, 1),
+            compute: Kind::Float,
         }
     }
 }
 
 impl Module for PatchGan {
     fn forward(&self, x: &Tensor) -> Tensor {
-        let y = lrelu(&self.c64.forward(x), 0.2);
+        let y = lrelu(&self.c64.forward(&x.to_kind(self.compute)), 0.2);
         let y = lrelu(&instance_norm(&self.c128.forward(&y)), 0.2);
         let y = lrelu(&instance_norm(&self.c256.forward(&y)), 0.2);
         let y = lrelu(&instance_norm(&self.c512.forward(&y)), 0.2);
-        self.out.forward(&y)
+        self.out.forward(&y).to_kind(Kind::Float)
     }
 }

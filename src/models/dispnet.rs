@@ -5,20 +5,22 @@
 //! Disparity head: a fraction of the input width, clamp(eta * raw, 0, 1), so in pixels it lies in
 //! [0, width] (METHOD.md "(choice)": the fraction, as DMC on the same data with the same eta).
 
-use super::layers::{ch, instance_norm, kaiming_conv, kaiming_upconv, lrelu, prediction_conv};
+use super::layers::{ch, instance_norm, kaiming_conv, kaiming_upconv, lrelu, prediction_conv, Conv};
 use tch::nn::{self, Module};
-use tch::Tensor;
+use tch::{Kind, Tensor};
 
 const SLOPE: f64 = 0.1;
 
 #[derive(Debug)]
 pub struct DispNet {
-    enc: Vec<nn::Conv2D>,
-    pr6: nn::Conv2D,
-    upconv: Vec<nn::ConvTranspose2D>,
-    iconv: Vec<nn::Conv2D>,
-    pr: Vec<nn::Conv2D>,
+    enc: Vec<Conv>,
+    pr6: Conv,
+    upconv: Vec<Conv>,
+    iconv: Vec<Conv>,
+    pr: Vec<Conv>,
     eta: f64,
+    /// The kind the layers compute in (`train.precision`); disparities come out in fp32.
+    pub compute: Kind,
 }
 
 /// The SMN's output: disparities as a fraction of the width, finest first ([N,2,H/2,W/2], ... H/16).
@@ -73,7 +75,7 @@ impl DispNet {
             pr.push(prediction_conv(&p / format!("pr{k}"), u));
             prev = u;
         }
-        DispNet { enc, pr6, upconv, iconv, pr, eta }
+        DispNet { enc, pr6, upconv, iconv, pr, eta, compute: Kind::Float }
     }
 
     /// The SMN input: instance-normalised left and right images concatenated on channels.
@@ -84,7 +86,7 @@ impl DispNet {
     /// Forward pass on a prepared input [N, in_ch, H, W] (H, W divisible by 64).
     pub fn forward(&self, x: &Tensor) -> Disparities {
         let mut feats = Vec::with_capacity(10);
-        let mut y = x.shallow_clone();
+        let mut y = x.to_kind(self.compute);
         for conv in &self.enc {
             y = lrelu(&conv.forward(&y), SLOPE);
             feats.push(y.shallow_clone());
@@ -102,7 +104,7 @@ impl DispNet {
             outs.push(raw.shallow_clone());
         }
         // outs: pr5, pr4, pr3, pr2, pr1; return pr1..pr4 (finest first) through the disparity head.
-        let scales = outs[1..].iter().rev().map(|r| (r * self.eta).clamp(0.0, 1.0)).collect();
+        let scales = outs[1..].iter().rev().map(|r| (r.to_kind(Kind::Float) * self.eta).clamp(0.0, 1.0)).collect();
         Disparities { scales }
     }
 }

@@ -1,12 +1,64 @@
-//! Building blocks shared by the networks: convolutions with the paper's initialisations, instance
-//! normalisation without affine parameters (as CycleGAN), the CycleGAN residual block, leaky ReLU.
+//! Building blocks shared by the networks: convolutions with the paper's initialisations (run in the
+//! kind of their input, for `train.precision`), instance normalisation without affine parameters (as
+//! CycleGAN), the CycleGAN residual block, leaky ReLU.
 
 use super::winograd;
 use tch::nn::{self, Init, Module};
 use tch::Tensor;
 
+/// A convolution or transposed convolution (square kernel, the same stride and padding on both axes)
+/// whose fp32 weights live in a VarStore and are used in the kind of the input: a bf16 input
+/// (`train.precision = "bf16"`) multiplies bf16 copies of the weights, and the copy is differentiable,
+/// so the gradients reach the fp32 weights. That is autocast's rule for convolutions, written out
+/// because tch's `autocast` covers only CUDA fp16. With an fp32 input it is `tch`'s `Conv2D` /
+/// `ConvTranspose2D` (the same libtorch call). The VarStore names ("weight", "bias") are tch's.
+#[derive(Debug)]
+pub struct Conv {
+    pub ws: Tensor,
+    pub bs: Option<Tensor>,
+    stride: i64,
+    padding: i64,
+    output_padding: i64,
+    transposed: bool,
+}
+
+impl Conv {
+    /// The weights and bias in the kind of `x` (the variables themselves where the kinds agree).
+    pub fn weights_for(&self, x: &Tensor) -> (Tensor, Option<Tensor>) {
+        let k = x.kind();
+        if self.ws.kind() == k {
+            return (self.ws.shallow_clone(), self.bs.as_ref().map(|b| b.shallow_clone()));
+        }
+        (self.ws.to_kind(k), self.bs.as_ref().map(|b| b.to_kind(k)))
+    }
+}
+
+impl Module for Conv {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let (w, b) = self.weights_for(x);
+        let (s, p) = ([self.stride; 2], [self.padding; 2]);
+        if self.transposed {
+            x.conv_transpose2d(&w, b.as_ref(), s, p, [self.output_padding; 2], 1, [1, 1])
+        } else {
+            x.conv2d(&w, b.as_ref(), s, p, [1, 1], 1)
+        }
+    }
+}
+
+fn conv(p: nn::Path, cin: i64, cout: i64, k: i64, cfg: nn::ConvConfig) -> Conv {
+    let (stride, padding) = (cfg.stride, cfg.padding);
+    let c = nn::conv2d(p, cin, cout, k, cfg);
+    Conv { ws: c.ws, bs: c.bs, stride, padding, output_padding: 0, transposed: false }
+}
+
+fn upconv(p: nn::Path, cin: i64, cout: i64, k: i64, cfg: nn::ConvTransposeConfig) -> Conv {
+    let (stride, padding, output_padding) = (cfg.stride, cfg.padding, cfg.output_padding);
+    let c = nn::conv_transpose2d(p, cin, cout, k, cfg);
+    Conv { ws: c.ws, bs: c.bs, stride, padding, output_padding, transposed: true }
+}
+
 /// N(0, 0.02) weights and zero biases: the STN and discriminator initialisation (CycleGAN).
-pub fn gauss_conv(p: nn::Path, cin: i64, cout: i64, k: i64, stride: i64, padding: i64) -> nn::Conv2D {
+pub fn gauss_conv(p: nn::Path, cin: i64, cout: i64, k: i64, stride: i64, padding: i64) -> Conv {
     let cfg = nn::ConvConfig {
         stride,
         padding,
@@ -14,11 +66,11 @@ pub fn gauss_conv(p: nn::Path, cin: i64, cout: i64, k: i64, stride: i64, padding
         bs_init: Init::Const(0.0),
         ..Default::default()
     };
-    nn::conv2d(p, cin, cout, k, cfg)
+    conv(p, cin, cout, k, cfg)
 }
 
 /// ConvTranspose 3x3, stride 2, padding 1, output_padding 1 (exact x2 upsampling), N(0, 0.02).
-pub fn gauss_upconv(p: nn::Path, cin: i64, cout: i64) -> nn::ConvTranspose2D {
+pub fn gauss_upconv(p: nn::Path, cin: i64, cout: i64) -> Conv {
     let cfg = nn::ConvTransposeConfig {
         stride: 2,
         padding: 1,
@@ -27,11 +79,11 @@ pub fn gauss_upconv(p: nn::Path, cin: i64, cout: i64) -> nn::ConvTranspose2D {
         bs_init: Init::Const(0.0),
         ..Default::default()
     };
-    nn::conv_transpose2d(p, cin, cout, 3, cfg)
+    upconv(p, cin, cout, 3, cfg)
 }
 
 /// Kaiming-normal weights (fan-in, leaky-ReLU gain as for ReLU) and zero biases: the SMN initialisation.
-pub fn kaiming_conv(p: nn::Path, cin: i64, cout: i64, k: i64, stride: i64) -> nn::Conv2D {
+pub fn kaiming_conv(p: nn::Path, cin: i64, cout: i64, k: i64, stride: i64) -> Conv {
     let cfg = nn::ConvConfig {
         stride,
         padding: (k - 1) / 2,
@@ -39,14 +91,14 @@ pub fn kaiming_conv(p: nn::Path, cin: i64, cout: i64, k: i64, stride: i64) -> nn
         bs_init: Init::Const(0.0),
         ..Default::default()
     };
-    nn::conv2d(p, cin, cout, k, cfg)
+    conv(p, cin, cout, k, cfg)
 }
 
 /// DispNet's prediction layers pr_k (3x3 -> 2 channels): Kaiming-normal weights (unscaled) and biases
 /// of 1, so that raw predictions start around 1 (disparity eta * 1 of the width) instead of half of
 /// them starting below the clamp at 0, where they get no gradient. (Our choice: the paper gives no
 /// bias initialisation; METHOD.md notes the fraction-of-width head keeps raw outputs near 1.)
-pub fn prediction_conv(p: nn::Path, cin: i64) -> nn::Conv2D {
+pub fn prediction_conv(p: nn::Path, cin: i64) -> Conv {
     let stdev = (2.0 / (cin * 9) as f64).sqrt();
     let cfg = nn::ConvConfig {
         stride: 1,
@@ -55,11 +107,11 @@ pub fn prediction_conv(p: nn::Path, cin: i64) -> nn::Conv2D {
         bs_init: Init::Const(1.0),
         ..Default::default()
     };
-    nn::conv2d(p, cin, 2, 3, cfg)
+    conv(p, cin, 2, 3, cfg)
 }
 
 /// ConvTranspose 4x4, stride 2, padding 1 (exact x2), Kaiming-normal: DispNet's upconvolutions.
-pub fn kaiming_upconv(p: nn::Path, cin: i64, cout: i64) -> nn::ConvTranspose2D {
+pub fn kaiming_upconv(p: nn::Path, cin: i64, cout: i64) -> Conv {
     let cfg = nn::ConvTransposeConfig {
         stride: 2,
         padding: 1,
@@ -67,7 +119,7 @@ pub fn kaiming_upconv(p: nn::Path, cin: i64, cout: i64) -> nn::ConvTranspose2D {
         bs_init: Init::Const(0.0),
         ..Default::default()
     };
-    nn::conv_transpose2d(p, cin, cout, 4, cfg)
+    upconv(p, cin, cout, 4, cfg)
 }
 
 /// Instance normalisation over each channel of each image, no affine parameters, no running stats.
@@ -94,19 +146,17 @@ pub fn lrelu(x: &Tensor, slope: f64) -> Tensor {
 /// padding k - 1 - p)): oneDNN's direct kernels pad the output channels to a block of 8, and its
 /// transposed ones do not, so forward + backward of the 7x7 -> 3 head at 512x384 take 0.27 s instead
 /// of 0.48 s (plain; `bench --what convs`) or 0.39 s (channels-last, which we used before). The same
-/// function as `conv.forward` (tested). It keeps its padding beside the layer because tch's `Conv2D` does not
-/// expose its configuration.
+/// function as `conv.forward` (tested).
 #[derive(Debug)]
 pub struct NarrowConv {
-    pub conv: nn::Conv2D,
-    padding: i64,
+    pub conv: Conv,
 }
 
 impl NarrowConv {
     /// `k` x `k` kernels, stride 1, `padding` zeros on each side (at most k - 1).
     pub fn new(p: nn::Path, cin: i64, cout: i64, k: i64, padding: i64) -> Self {
         assert!(padding < k, "NarrowConv: padding below the kernel size");
-        NarrowConv { conv: gauss_conv(p, cin, cout, k, 1, padding), padding }
+        NarrowConv { conv: gauss_conv(p, cin, cout, k, 1, padding) }
     }
 }
 
@@ -115,10 +165,10 @@ impl Module for NarrowConv {
         if x.device() != tch::Device::Cpu {
             return self.conv.forward(x);
         }
-        let ws = &self.conv.ws;
-        let q = ws.size()[2] - 1 - self.padding;
+        let (ws, bs) = self.conv.weights_for(x);
+        let q = ws.size()[2] - 1 - self.conv.padding;
         let flipped = ws.flip([2, 3]).transpose(0, 1);
-        x.conv_transpose2d(&flipped, self.conv.bs.as_ref(), [1, 1], [q, q], [0, 0], 1, [1, 1])
+        x.conv_transpose2d(&flipped, bs.as_ref(), [1, 1], [q, q], [0, 0], 1, [1, 1])
     }
 }
 
@@ -137,8 +187,8 @@ pub fn ch(c: i64, width: f64) -> i64 {
 /// CycleGAN residual block: ReflectionPad(1), Conv 3x3, IN, ReLU, ReflectionPad(1), Conv 3x3, IN, + x.
 #[derive(Debug)]
 pub struct ResBlock {
-    conv1: nn::Conv2D,
-    conv2: nn::Conv2D,
+    conv1: Conv,
+    conv2: Conv,
 }
 
 impl ResBlock {
@@ -155,7 +205,10 @@ impl Module for ResBlock {
     /// transformed input, the ReLU of a recorded graph keeps only a mask.
     fn forward(&self, x: &Tensor) -> Tensor {
         let pad = |t: &Tensor| t.reflection_pad2d([1, 1, 1, 1]);
-        let conv = |c: &nn::Conv2D, xp: &Tensor| winograd::conv3x3(xp, &c.ws, c.bs.as_ref());
+        let conv = |c: &Conv, xp: &Tensor| {
+            let (w, b) = c.weights_for(xp);
+            winograd::conv3x3(xp, &w, b.as_ref())
+        };
         let y = pad(&instance_norm(&conv(&self.conv1, &pad(x))));
         let y = if y.requires_grad() && winograd::suits(&y) { relu_keeping_mask(&y) } else { y.relu() };
         let y = instance_norm(&conv(&self.conv2, &y));

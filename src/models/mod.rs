@@ -12,7 +12,7 @@ pub use discriminator::PatchGan;
 pub use dispnet::{DispNet, Disparities};
 pub use translator::SpectralTranslator;
 
-use crate::config::{Config, SmnInput};
+use crate::config::{Config, Precision, SmnInput};
 use tch::{nn, Tensor};
 
 /// The translator and its two discriminators: a config has all three or none (Only SMN).
@@ -46,7 +46,18 @@ impl Networks {
             d_b: PatchGan::new(&disc_vs.root() / "d_b", m.stn_width),
         });
         let smn = DispNet::new(&smn_vs.root() / "smn", smn_channels(m.smn_input), m.smn_width, m.eta);
-        Networks { stn_vs, disc_vs, smn_vs, gan, smn }
+        let mut nets = Networks { stn_vs, disc_vs, smn_vs, gan, smn };
+        nets.set_precision(cfg.train.precision);
+        nets
+    }
+
+    /// The kind every network computes in (`train.precision`); the weights stay fp32 either way.
+    pub fn set_precision(&mut self, p: Precision) {
+        let k = p.kind();
+        if let Some(g) = &mut self.gan {
+            (g.stn.compute, g.d_a.compute, g.d_b.compute) = (k, k, k);
+        }
+        self.smn.compute = k;
     }
 
     /// The translator, where the config has one.

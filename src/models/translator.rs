@@ -6,7 +6,7 @@
 //! The plain CycleGAN of the "STN + SMN" ablation has two full generators G_AB, G_BA (9 residual
 //! blocks, no shared encoder) behind the same interface.
 
-use super::layers::{ch, gauss_conv, gauss_upconv, instance_norm, NarrowConv, ResBlock};
+use super::layers::{ch, gauss_conv, gauss_upconv, instance_norm, Conv, NarrowConv, ResBlock};
 use crate::config::{ModelConfig, Translator, Upsample};
 use tch::nn::{self, Module};
 use tch::Tensor;
@@ -14,9 +14,9 @@ use tch::Tensor;
 /// c7s1-64, d128, d256, then residual blocks: the encoder half of a CycleGAN generator.
 #[derive(Debug)]
 pub struct Encoder {
-    c1: nn::Conv2D,
-    d1: nn::Conv2D,
-    d2: nn::Conv2D,
+    c1: Conv,
+    d1: Conv,
+    d2: Conv,
     res: Vec<ResBlock>,
 }
 
@@ -47,9 +47,9 @@ impl Module for Encoder {
 /// A decoder's x2 upsampling layer (`model.stn_upsample`).
 #[derive(Debug)]
 enum Up {
-    Transpose(nn::ConvTranspose2D),
+    Transpose(Conv),
     /// Nearest x2, then conv 3x3 (padding 1).
-    Resize(nn::Conv2D),
+    Resize(Conv),
 }
 
 impl Up {
@@ -135,6 +135,9 @@ pub struct GanOutputs {
 #[derive(Debug)]
 pub struct SpectralTranslator {
     kind: Kind,
+    /// The kind the layers compute in (`train.precision`): inputs are cast to it on the way in and
+    /// every image comes out in fp32.
+    pub compute: tch::Kind,
 }
 
 impl SpectralTranslator {
@@ -161,23 +164,38 @@ impl SpectralTranslator {
             },
             Translator::None => return None,
         };
-        Some(SpectralTranslator { kind })
+        Some(SpectralTranslator { kind, compute: tch::Kind::Float })
     }
 
     pub fn is_fcycle(&self) -> bool {
         matches!(self.kind, Kind::FCycle { .. })
     }
 
+    /// `x` in the compute kind.
+    fn input(&self, x: &Tensor) -> Tensor {
+        x.to_kind(self.compute)
+    }
+
     /// A -> B (VIS to fake NIR): G_B(F(x)) or G_AB(x).
     pub fn to_b(&self, x: &Tensor) -> Tensor {
+        fp32(&self.b_of(&self.input(x)))
+    }
+
+    /// B -> A (NIR to fake VIS): G_A(F(x)) or G_BA(x).
+    pub fn to_a(&self, x: &Tensor) -> Tensor {
+        fp32(&self.a_of(&self.input(x)))
+    }
+
+    /// `to_b` in the compute kind.
+    fn b_of(&self, x: &Tensor) -> Tensor {
         match &self.kind {
             Kind::FCycle { f, g_b, .. } => g_b.forward(&f.forward(x)),
             Kind::Cycle { g_ab, .. } => g_ab.1.forward(&g_ab.0.forward(x)),
         }
     }
 
-    /// B -> A (NIR to fake VIS): G_A(F(x)) or G_BA(x).
-    pub fn to_a(&self, x: &Tensor) -> Tensor {
+    /// `to_a` in the compute kind.
+    fn a_of(&self, x: &Tensor) -> Tensor {
         match &self.kind {
             Kind::FCycle { f, g_a, .. } => g_a.forward(&f.forward(x)),
             Kind::Cycle { g_ba, .. } => g_ba.1.forward(&g_ba.0.forward(x)),
@@ -187,20 +205,23 @@ impl SpectralTranslator {
     /// Both translations at once, (A -> B of `a`, B -> A of `b`). F-cycleGAN encodes both views in one
     /// batched pass of the shared F (instance norm is per image, so this equals two passes).
     pub fn translate_both(&self, a: &Tensor, b: &Tensor) -> (Tensor, Tensor) {
-        match &self.kind {
+        let (a, b) = (self.input(a), self.input(b));
+        let (fake_b, fake_a) = match &self.kind {
             Kind::FCycle { f, g_a, g_b } => {
                 let n = a.size()[0];
-                let x = f.forward(&Tensor::cat(&[a, b], 0));
+                let x = f.forward(&Tensor::cat(&[&a, &b], 0));
                 (g_b.forward(&x.narrow(0, 0, n)), g_a.forward(&x.narrow(0, n, n)))
             }
-            Kind::Cycle { .. } => (self.to_b(a), self.to_a(b)),
-        }
+            Kind::Cycle { .. } => (self.b_of(&a), self.a_of(&b)),
+        };
+        (fp32(&fake_b), fp32(&fake_a))
     }
 
     /// The forward pass of the GAN step. F-cycleGAN shares F's encodings between translation and
     /// reconstruction and batches the two spectra through F and each decoder.
     pub fn gan_forward(&self, a: &Tensor, b: &Tensor) -> GanOutputs {
-        match &self.kind {
+        let (a, b) = (&self.input(a), &self.input(b));
+        let out = match &self.kind {
             Kind::FCycle { f, g_a, g_b } => {
                 let n = a.size()[0];
                 let x = f.forward(&Tensor::cat(&[a, b], 0)); // [X_A; X_B]
@@ -215,12 +236,24 @@ impl SpectralTranslator {
                 GanOutputs { fake_a, fake_b, cyc_a, cyc_b, rec: Some((rec_a, rec_b)) }
             }
             Kind::Cycle { .. } => {
-                let fake_b = self.to_b(a);
-                let fake_a = self.to_a(b);
-                let cyc_a = self.to_a(&fake_b);
-                let cyc_b = self.to_b(&fake_a);
+                let fake_b = self.b_of(a);
+                let fake_a = self.a_of(b);
+                let cyc_a = self.a_of(&fake_b);
+                let cyc_b = self.b_of(&fake_a);
                 GanOutputs { fake_a, fake_b, cyc_a, cyc_b, rec: None }
             }
+        };
+        GanOutputs {
+            fake_a: fp32(&out.fake_a),
+            fake_b: fp32(&out.fake_b),
+            cyc_a: fp32(&out.cyc_a),
+            cyc_b: fp32(&out.cyc_b),
+            rec: out.rec.map(|(a, b)| (fp32(&a), fp32(&b))),
         }
     }
+}
+
+/// An output image in fp32, whatever kind the layers computed in (the losses are taken in fp32).
+fn fp32(x: &Tensor) -> Tensor {
+    x.to_kind(tch::Kind::Float)
 }
