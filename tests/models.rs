@@ -210,7 +210,8 @@ fn grads(y: &Tensor, weight: &Tensor, inputs: &[&Tensor]) -> Vec<Tensor> {
 
 #[test]
 fn winograd_forms_compute_the_same_convolution_and_gradients() {
-    use xstereo::models::winograd::{conv3x3, kernel_rows, rows, tiles};
+    use xstereo::models::winograd::{conv3x3_when, kernel_rows, rows, tiles};
+    let conv3x3 = |xp: &Tensor, w: &Tensor, b: Option<&Tensor>| conv3x3_when(xp, w, b, true);
     let d = (Kind::Double, Device::Cpu);
     // Both forms against libtorch's convolution in double precision: forward and the gradients of the
     // input, the kernels and the bias, at batch 1 and 2, non-square, channels in != out.
@@ -231,7 +232,7 @@ fn winograd_forms_compute_the_same_convolution_and_gradients() {
             }
         }
     }
-    // conv3x3 picks: the plain convolution for few channels or an odd size (bit for bit), the tile form
+    // conv3x3 (where the machine uses the forms) picks: the plain convolution for few channels or an odd size (bit for bit), the tile form
     // where no graph is recorded and the row form where one is (each bit for bit, and equal to the plain
     // convolution up to float rounding).
     let f = (Kind::Float, Device::Cpu);

@@ -210,7 +210,7 @@ impl Module for ResBlock {
             winograd::conv3x3(xp, &w, b.as_ref())
         };
         let y = pad(&instance_norm(&conv(&self.conv1, &pad(x))));
-        let y = if y.requires_grad() && winograd::suits(&y) { relu_keeping_mask(&y) } else { y.relu() };
+        let y = if y.requires_grad() && winograd::used(&y) { relu_keeping_mask(&y) } else { y.relu() };
         let y = instance_norm(&conv(&self.conv2, &y));
         x + y
     }

@@ -14,8 +14,8 @@
 //!   one grouped convolution. It keeps 2x the input. About 23 % less time; used where a graph is
 //!   recorded, so that training keeps its memory below PyTorch's.
 //!
-//! Elsewhere (few channels, few tiles, odd sizes, CUDA) the plain convolution is as fast or faster, and
-//! `conv3x3` takes it.
+//! Elsewhere (few channels, few tiles, odd sizes, CUDA, and CPUs with AVX-512, whose oneDNN kernels
+//! beat both forms: `enabled`) the plain convolution is as fast or faster, and `conv3x3` takes it.
 
 use tch::{Device, Kind, Tensor};
 
@@ -38,11 +38,47 @@ pub fn suits(xp: &Tensor) -> bool {
     h > 0 && w > 0 && h % 2 == 0 && w % 2 == 0 && c >= MIN_CHANNELS && n * (h / 2) * (w / 2) >= 2 * c
 }
 
+/// Whether this machine uses the Winograd forms at all: `XSTEREO_WINOGRAD=on` or `off`, or by default
+/// only on x86 CPUs without AVX-512. Measured both ways: on an AMD EPYC (Zen 1, AVX2) oneDNN's
+/// direct 3x3 convolutions ran at the machine's GEMM peak and the forms took the paper preset's
+/// iteration to 0.80 of PyTorch's; on an Intel Xeon with AVX-512 and AMX, oneDNN's own kernels are
+/// faster (256x192, paper widths: iteration 9.5 s against 10.3 s, inference 0.66 s against 0.85 s,
+/// peak memory 3.5 against 3.9 GB without the forms).
+pub fn enabled() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| match std::env::var("XSTEREO_WINOGRAD").as_deref() {
+        Ok("on") => true,
+        Ok("off") => false,
+        _ => !cpu_has_avx512(),
+    })
+}
+
+#[cfg(target_arch = "x86_64")]
+fn cpu_has_avx512() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f")
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn cpu_has_avx512() -> bool {
+    false
+}
+
+/// Whether `conv3x3` takes a Winograd form for `xp` on this machine.
+pub fn used(xp: &Tensor) -> bool {
+    enabled() && suits(xp)
+}
+
 /// Valid 3x3 convolution of `xp` ([N, Ci, H+2, W+2]) by `w` ([Co, Ci, 3, 3]) plus the bias, in the
-/// fastest form for it: `tiles` where no graph is recorded, `rows` where one is, the plain convolution
-/// where neither form `suits`.
+/// fastest form for it on this machine (`conv3x3_when` with `enabled()`).
 pub fn conv3x3(xp: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
-    if !suits(xp) {
+    conv3x3_when(xp, w, b, enabled())
+}
+
+/// `conv3x3` with the machine rule given: with `winograd`, `tiles` where no graph is recorded and
+/// `rows` where one is, wherever a form `suits` the input; otherwise, and elsewhere, the plain
+/// convolution.
+pub fn conv3x3_when(xp: &Tensor, w: &Tensor, b: Option<&Tensor>, winograd: bool) -> Tensor {
+    if !winograd || !suits(xp) {
         return xp.conv2d(w, b, [1, 1], [0, 0], [1, 1], 1);
     }
     // G applied down the kernels' rows; the result needs a gradient exactly when a graph is recorded.
