@@ -50,6 +50,13 @@ pub enum Supervision {
     Cross,
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AuxTranslations {
+    Keep,
+    Recompute,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
@@ -231,6 +238,10 @@ pub struct TrainConfig {
     pub val_every: u64,
     /// The networks' compute precision (`fp32`, or `bf16` forward passes with fp32 master weights).
     pub precision: Precision,
+    /// Step 4's translations: `keep` the graph of step 3's translation pass (one STN forward, its graph
+    /// alive while the SMN trains) or `recompute` them in step 4 (one more STN forward, less memory at
+    /// step 3). The same function either way.
+    pub aux_translations: AuxTranslations,
 }
 
 impl Default for TrainConfig {
@@ -255,6 +266,7 @@ impl Default for TrainConfig {
             keep_checkpoints: 3,
             val_every: 0,
             precision: Precision::Fp32,
+            aux_translations: AuxTranslations::Keep,
         }
     }
 }

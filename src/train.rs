@@ -16,7 +16,7 @@
 
 use crate::adam::Adam;
 use crate::checkpoint::{self, TrainState};
-use crate::config::{Config, SmnInput, Supervision, Translator};
+use crate::config::{AuxTranslations, Config, SmnInput, Supervision, Translator};
 use crate::losses::{self, SmnWeights};
 use crate::models::translator::GanOutputs;
 use crate::models::{Disparities, Networks};
@@ -323,13 +323,13 @@ impl Trainer {
     /// Step 3: the SMN on L_SMN, its inputs and supervision the STN's translations of the unflipped
     /// views, detached (no gradient reaches the STN).
     pub fn step_smn(&mut self, a: &Tensor, b: &Tensor, rep: &mut StepReport) -> Result<SmnPass> {
-        let aux = self.has_aux();
+        let keep = self.has_aux() && self.cfg.train.aux_translations == AuxTranslations::Keep;
         let stn = self.nets.stn().filter(|_| self.needs_translations());
         let (fake_nir_l, fake_vis_r) = if let Some(stn) = stn {
-            // With the auxiliary loss on, keep the graph: step 4 trains the STN through these outputs
-            // (its weights do not change in step 3). Otherwise no graph is built.
+            // With the auxiliary loss on and `keep`, keep the graph: step 4 trains the STN through
+            // these outputs (its weights do not change in step 3). Otherwise no graph is built.
             let run = || stn.translate_both(a, b);
-            let (fb, fa) = if aux { run() } else { tch::no_grad(run) };
+            let (fb, fa) = if keep { run() } else { tch::no_grad(run) };
             (Some(fb), Some(fa))
         } else {
             (None, None)
@@ -350,7 +350,16 @@ impl Trainer {
 
     /// Step 4: F, G_A, G_B on the auxiliary loss, the SMN's finest disparity detached (SMN frozen).
     pub fn step_aux(&mut self, a: &Tensor, b: &Tensor, smn: &SmnPass, rep: &mut StepReport) -> Result<()> {
-        let (Some(fb), Some(fa)) = (smn.fake_nir_l.as_ref(), smn.fake_vis_r.as_ref()) else {
+        // `recompute`: the same translations again, this time with a graph (the weights are step 3's).
+        let again = match (self.cfg.train.aux_translations, self.nets.stn()) {
+            (AuxTranslations::Recompute, Some(stn)) => Some(stn.translate_both(a, b)),
+            _ => None,
+        };
+        let (Some(fb), Some(fa)) = again
+            .as_ref()
+            .map(|(fb, fa)| (Some(fb), Some(fa)))
+            .unwrap_or((smn.fake_nir_l.as_ref(), smn.fake_vis_r.as_ref()))
+        else {
             bail!("step 4 needs the STN's translations")
         };
         let (h, w) = (a.size()[2], a.size()[3]);

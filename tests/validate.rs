@@ -162,9 +162,14 @@ fn validation_during_training_logs_metrics_references_and_keeps_the_best_checkpo
         "trans_proc_l1_grey",
         "sup_nir_ratio_true",
         "sup_nir_ratio_grey",
+        "sup_nir_ratio_colourmap",
+        "trans_proc_l1_colourmap",
     ] {
         assert!(refs[0][k].as_f64().is_some_and(|v| v.is_finite()), "reference {k} missing: {}", refs[0]);
     }
+    // The colour map is fitted to the scenes' own NIR, and grey is one of the maps it could have been.
+    let r = |k: &str| refs[0][k].as_f64().unwrap();
+    assert!(r("trans_proc_l1_colourmap") < r("trans_proc_l1_grey"), "{}", refs[0]);
     let vals: Vec<_> = recs.iter().filter(|r| r["kind"] == "val").collect();
     // tiny: 4 iterations, validation at 2 (warm-up end) and 4.
     assert_eq!(vals.iter().map(|r| r["step"].as_u64().unwrap()).collect::<Vec<_>>(), vec![2, 4]);
