@@ -205,3 +205,25 @@ fn bf16_training_learns_the_varying_field_as_fp32_does() {
     assert!(after < oracle, "bf16: EPE {after:.3} px is not below the oracle constant's {oracle:.3} px");
     assert!(after < 0.8 * before, "bf16: EPE {before:.3} -> {after:.3} px: not well below the untrained network's");
 }
+
+#[test]
+fn recomputing_step_4_translations_trains_the_same_weights_as_keeping_their_graph() {
+    // The same seed, batch and two full iterations with train.aux_translations = keep / recompute:
+    // every weight equal up to float rounding (the same function, one more forward pass).
+    let _g = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let (a, b) = constant_disparity_pair(2, 64, 64, 3.0, 0.5);
+    let run = |how: &str| {
+        let cfg = tiny_with(&[&format!("train.aux_translations=\"{how}\"")]);
+        let mut t = Trainer::new(&cfg, Device::Cpu, 3);
+        for _ in 0..2 {
+            t.train_step(&a, &b, false).unwrap();
+        }
+        t.nets
+    };
+    let (keep, again) = (run("keep"), run("recompute"));
+    for ((name, vs), (_, vs2)) in keep.groups().into_iter().zip(again.groups()) {
+        let (v1, v2) = (vs.variables(), vs2.variables());
+        let worst = v1.iter().map(|(k, t)| max_abs_diff(t, &v2[k])).fold(0.0, f64::max);
+        assert!(worst < 1e-5, "{name}: weights differ by {worst} between keep and recompute");
+    }
+}

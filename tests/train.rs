@@ -253,24 +253,3 @@ fn adam_follows_the_formula_with_flat_moments_and_skips_parameters_without_gradi
     assert_eq!(state["t.m.b"].size(), vec![1, 1]);
     assert!((state["t.m.b"].double_value(&[0, 0]) - m).abs() < 1e-6);
 }
-
-#[test]
-fn recomputing_step_4_translations_trains_the_same_weights_as_keeping_their_graph() {
-    // The same seed, batch and two full iterations with train.aux_translations = keep / recompute:
-    // every weight equal up to float rounding (the same function, one more forward pass).
-    let (a, b) = batch();
-    let run = |how: &str| {
-        let cfg = tiny_with(&[&format!("train.aux_translations=\"{how}\"")]);
-        let mut t = Trainer::new(&cfg, Device::Cpu, 3);
-        for _ in 0..2 {
-            t.train_step(&a, &b, false).unwrap();
-        }
-        t.nets
-    };
-    let (keep, again) = (run("keep"), run("recompute"));
-    for ((name, vs), (_, vs2)) in keep.groups().into_iter().zip(again.groups()) {
-        let (v1, v2) = (vs.variables(), vs2.variables());
-        let worst = v1.iter().map(|(k, t)| max_abs_diff(t, &v2[k])).fold(0.0, f64::max);
-        assert!(worst < 1e-5, "{name}: weights differ by {worst} between keep and recompute");
-    }
-}
