@@ -627,7 +627,7 @@ fn simulate_cmd(what: SimCmd) -> Result<()> {
                 Some(p) => data::nir::NirModel::from_json(&p)?,
                 None => data::nir::NirModel::default(),
             };
-            let n = simulate::render(&input, &out, &m, |name| tracing::info!("rendered {name}"))?;
+            let n = simulate::render(&input, &out, &m, |name| tracing::debug!("rendered {name}"))?;
             println!("{n} scenes rendered into {}", out.display());
         }
         SimCmd::Procedural { count, size: (w, h), seed, right, out } => {
