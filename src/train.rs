@@ -350,17 +350,12 @@ impl Trainer {
 
     /// Step 4: F, G_A, G_B on the auxiliary loss, the SMN's finest disparity detached (SMN frozen).
     pub fn step_aux(&mut self, a: &Tensor, b: &Tensor, smn: &SmnPass, rep: &mut StepReport) -> Result<()> {
-        // `recompute`: the same translations again, this time with a graph (the weights are step 3's).
-        let again = match (self.cfg.train.aux_translations, self.nets.stn()) {
-            (AuxTranslations::Recompute, Some(stn)) => Some(stn.translate_both(a, b)),
-            _ => None,
-        };
-        let (Some(fb), Some(fa)) = again
-            .as_ref()
-            .map(|(fb, fa)| (Some(fb), Some(fa)))
-            .unwrap_or((smn.fake_nir_l.as_ref(), smn.fake_vis_r.as_ref()))
-        else {
-            bail!("step 4 needs the STN's translations")
+        // `keep`: step 3's translations and their graph; `recompute`: the same translations again, this
+        // time with a graph (the weights are step 3's).
+        let (fb, fa) = match (self.cfg.train.aux_translations, self.nets.stn(), &smn.fake_nir_l, &smn.fake_vis_r) {
+            (AuxTranslations::Recompute, Some(stn), _, _) => stn.translate_both(a, b),
+            (AuxTranslations::Keep, _, Some(fb), Some(fa)) => (fb.shallow_clone(), fa.shallow_clone()),
+            _ => bail!("step 4 needs the STN's translations"),
         };
         let (h, w) = (a.size()[2], a.size()[3]);
         let px = |d: Tensor| d.detach().upsample_bilinear2d([h, w], false, None, None) * w as f64;
@@ -369,7 +364,7 @@ impl Trainer {
         let Some(opt) = self.gan.as_mut().and_then(|g| g.opt_aux.as_mut()) else {
             bail!("step 4 needs the auxiliary loss's optimiser (loss.aux)")
         };
-        let loss = losses::aux_loss(fb, b, fa, a, &d_l, &d_r, alpha);
+        let loss = losses::aux_loss(&fb, b, &fa, a, &d_l, &d_r, alpha);
         let v = descend(opt, &loss);
         rep.losses.push(("aux", v));
         Ok(())

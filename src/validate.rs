@@ -123,14 +123,20 @@ fn score_views<'a>(
     views: impl ExactSizeIterator<Item = (&'a Image, &'a Image)>,
     mut f: impl FnMut(&Image) -> Result<Image>,
 ) -> Result<(f64, f64)> {
-    let n = views.len().max(1) as f64;
+    let made = views.map(|(vis, nir)| Ok((f(vis)?, nir))).collect::<Result<Vec<_>>>()?;
+    Ok(mean_scores(made.iter().map(|(m, nir)| (m, *nir))))
+}
+
+/// (L1, SSIM) means of images against their NIR, over (image, NIR) pairs.
+fn mean_scores<'a>(pairs: impl ExactSizeIterator<Item = (&'a Image, &'a Image)>) -> (f64, f64) {
+    let n = pairs.len().max(1) as f64;
     let (mut l1, mut ssim) = (0.0, 0.0);
-    for (vis, nir) in views {
-        let (a, b) = image_scores(&f(vis)?, nir);
+    for (img, nir) in pairs {
+        let (a, b) = image_scores(img, nir);
         l1 += a;
         ssim += b;
     }
-    Ok((l1 / n, ssim / n))
+    (l1 / n, ssim / n)
 }
 
 /// `score_views` over aligned pairs.
@@ -234,8 +240,7 @@ impl Validator {
             // translator that only recolours can reach.
             let fit = NirModel::fit(self.procedural.iter().map(|s| (&s.vis, &s.nir)))?;
             let fits: Vec<Image> = self.procedural.iter().map(|s| fit.render(&s.vis)).collect();
-            let (l1, ssim) =
-                score_views(fits.iter().zip(&self.procedural).map(|(f, s)| (f, &s.nir)), |f| Ok(f.clone()))?;
+            let (l1, ssim) = mean_scores(fits.iter().zip(self.procedural.iter().map(|s| &s.nir)));
             out.extend([("trans_proc_l1_colourmap".into(), l1), ("trans_proc_ssim_colourmap".into(), ssim)]);
             out.push(("sup_nir_ratio_colourmap".into(), self.mean_supervision_ratio(cfg, &fits)));
         }
@@ -285,8 +290,7 @@ impl Validator {
             if !self.procedural.is_empty() {
                 // One translation per scene, for both scores.
                 let fakes = self.procedural.iter().map(|s| fake(&s.vis)).collect::<Result<Vec<_>>>()?;
-                let (l1, ssim) =
-                    score_views(fakes.iter().zip(&self.procedural).map(|(f, s)| (f, &s.nir)), |f| Ok(f.clone()))?;
+                let (l1, ssim) = mean_scores(fakes.iter().zip(self.procedural.iter().map(|s| &s.nir)));
                 let ratio = self.mean_supervision_ratio(cfg, &fakes);
                 out.extend([
                     ("trans_proc_l1".into(), l1),

@@ -184,26 +184,32 @@ fn varying_field_epe(extra: &[&str]) -> (f64, f64, f64) {
     (before, epe(&t), oracle)
 }
 
+/// Trains `varying_field_epe` under `extra` and asserts that it matches: the EPE on unseen scenes below
+/// that of each scene's mean true disparity (the best a model that does not match can do) and well below
+/// the untrained network's.
+fn assert_learns_the_varying_field(label: &str, extra: &[&str]) {
+    let (before, after, oracle) = varying_field_epe(extra);
+    eprintln!("{label} validation EPE: untrained {before:.3}, after 300 steps {after:.3}, oracle constant {oracle:.3}");
+    assert!(
+        after < oracle,
+        "{label}: EPE {after:.3} px is not below the oracle constant's {oracle:.3} px: not matching"
+    );
+    assert!(after < 0.8 * before, "{label}: EPE {before:.3} -> {after:.3} px: not well below the untrained network's");
+}
+
 #[test]
 fn the_smn_learns_a_varying_disparity_field_better_than_the_oracle_constant() {
     let _g = RNG.lock().unwrap_or_else(|e| e.into_inner());
-    // After a fixed budget the EPE on unseen scenes must fall well below that of each scene's mean true
-    // disparity, the best a model that does not match can do.
-    let (before, after, oracle) = varying_field_epe(&[]);
-    eprintln!("validation EPE: untrained {before:.3}, after 300 steps {after:.3}, oracle constant {oracle:.3}");
-    // Measured: 2.12 -> 1.53 px against the oracle's 1.84 px.
-    assert!(after < oracle, "EPE {after:.3} px is not below the oracle constant's {oracle:.3} px: not matching");
-    assert!(after < 0.8 * before, "EPE {before:.3} -> {after:.3} px: not well below the untrained network's");
+    // Measured: 2.12 -> 1.58 px against the oracle's 1.84 px.
+    assert_learns_the_varying_field("fp32", &[]);
 }
 
 #[test]
 fn bf16_training_learns_the_varying_field_as_fp32_does() {
     let _g = RNG.lock().unwrap_or_else(|e| e.into_inner());
-    // The same run in bf16 (forward passes in bfloat16, fp32 weights and Adam moments).
-    let (before, after, oracle) = varying_field_epe(&["train.precision=\"bf16\""]);
-    eprintln!("bf16 validation EPE: untrained {before:.3}, after 300 steps {after:.3}, oracle constant {oracle:.3}");
-    assert!(after < oracle, "bf16: EPE {after:.3} px is not below the oracle constant's {oracle:.3} px");
-    assert!(after < 0.8 * before, "bf16: EPE {before:.3} -> {after:.3} px: not well below the untrained network's");
+    // The same run in bf16 (forward passes in bfloat16, fp32 weights and Adam moments). Measured: 2.12
+    // -> 1.60 px, against fp32's 1.58 px.
+    assert_learns_the_varying_field("bf16", &["train.precision=\"bf16\""]);
 }
 
 #[test]

@@ -35,7 +35,7 @@ fn median(v: &mut [f64]) -> f64 {
     }
 }
 
-pub use crate::device::peak_rss_mb;
+use crate::device::peak_rss_mb;
 
 /// GPU memory (MiB) used by process `pid` as `nvidia-smi` reports it, or None without one.
 fn gpu_used_mib(pid: u32) -> Option<u64> {
