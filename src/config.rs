@@ -57,6 +57,17 @@ pub enum AuxTranslations {
     Recompute,
 }
 
+/// The disparity step 4 warps the other view with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AuxDisparity {
+    /// The SMN's own prediction of step 3, detached (the paper).
+    Smn,
+    /// The training data's ground truth (an oracle control: the loop with a perfect SMN; needs
+    /// training pairs with disparities, such as procedural scenes or folders with `disp.pfm`).
+    Truth,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
@@ -183,6 +194,11 @@ pub struct LossConfig {
     /// The SMN's appearance term at full resolution (every scale's disparity upsampled before warping,
     /// monodepth2) instead of at each scale (monodepth, the paper's reference).
     pub full_res: bool,
+    /// The disparity of the auxiliary loss: `smn` (the paper) or `truth` (an oracle control).
+    pub aux_disparity: AuxDisparity,
+    /// The auxiliary loss on images area-averaged over `aux_lowpass` x `aux_lowpass` blocks (1: at
+    /// full resolution, the paper): a disparity a few pixels off still aligns the low frequencies.
+    pub aux_lowpass: i64,
 }
 
 impl Default for LossConfig {
@@ -204,6 +220,8 @@ impl Default for LossConfig {
             pool_size: 50,
             aux_ramp: 0,
             full_res: false,
+            aux_disparity: AuxDisparity::Smn,
+            aux_lowpass: 1,
         }
     }
 }
@@ -398,6 +416,9 @@ impl Config {
         }
         if self.loss.ssim_window < 1 || self.loss.ssim_window % 2 == 0 {
             bail!("config: loss.ssim_window = {}: must be odd and positive", self.loss.ssim_window);
+        }
+        if self.loss.aux_lowpass < 1 {
+            bail!("config: loss.aux_lowpass = {}: must be at least 1 (1: full resolution)", self.loss.aux_lowpass);
         }
         if self.train.iterations == 0 && self.train.epochs + self.train.warmup_epochs == 0 {
             bail!("config: no budget: set train.iterations or train.epochs");

@@ -145,7 +145,10 @@ pub fn smn_loss(disp: &Disparities, sup_l: &Tensor, sup_r: &Tensor, wt: &SmnWeig
 }
 
 /// Auxiliary STN loss, alpha_aux (|G_B(F(I_l)) - omega(I_r, d_l)| + |G_A(F(I_r)) - omega(I_l, d_r)|),
-/// masked to in-view pixels. Disparities in pixels of these images, already detached by the caller.
+/// masked to in-view pixels (and to finite disparities). Disparities in pixels of these images, already
+/// detached by the caller. With `lowpass` k > 1 both sides are area-averaged over k x k blocks first,
+/// and a block counts only where all of its pixels are in view.
+#[allow(clippy::too_many_arguments)]
 pub fn aux_loss(
     fake_nir_left: &Tensor,
     right: &Tensor,
@@ -154,9 +157,19 @@ pub fn aux_loss(
     d_l_px: &Tensor,
     d_r_px: &Tensor,
     alpha_aux: f64,
+    lowpass: i64,
 ) -> Tensor {
-    let (warped_r, mask_l) = warp(right, d_l_px, -1.0);
-    let (warped_l, mask_r) = warp(left, d_r_px, 1.0);
-    (masked_mean(&(fake_nir_left - warped_r).abs(), &mask_l) + masked_mean(&(fake_vis_right - warped_l).abs(), &mask_r))
-        * alpha_aux
+    let term = |fake: &Tensor, other: &Tensor, d: &Tensor, sign: f64| {
+        let valid = d.isfinite().to_kind(Kind::Float);
+        let (warped, mask) = warp(other, &d.nan_to_num(0.0, 0.0, 0.0), sign);
+        let mask = mask * valid;
+        if lowpass > 1 {
+            let pool = |t: &Tensor| t.avg_pool2d([lowpass, lowpass], [lowpass, lowpass], [0, 0], true, true, None);
+            let full = pool(&mask).ge(1.0 - 1e-6).to_kind(Kind::Float);
+            masked_mean(&(pool(fake) - pool(&warped)).abs(), &full)
+        } else {
+            masked_mean(&(fake - warped).abs(), &mask)
+        }
+    };
+    (term(fake_nir_left, right, d_l_px, -1.0) + term(fake_vis_right, left, d_r_px, 1.0)) * alpha_aux
 }

@@ -16,7 +16,7 @@
 
 use crate::adam::Adam;
 use crate::checkpoint::{self, TrainState};
-use crate::config::{AuxTranslations, Config, SmnInput, Supervision, Translator};
+use crate::config::{AuxDisparity, AuxTranslations, Config, SmnInput, Supervision, Translator};
 use crate::losses::{self, SmnWeights};
 use crate::models::translator::GanOutputs;
 use crate::models::{Disparities, Networks};
@@ -81,6 +81,9 @@ pub struct Trainer {
     pub sync_timing: bool,
     /// Loss terms not yet read back: (iteration, term, scalar on the device).
     pub pending: Vec<(u64, &'static str, Tensor)>,
+    /// The current batch's true left disparities [N,1,H,W] in pixels (NaN: none), set by the training
+    /// loop before each step where `loss.aux_disparity = "truth"`.
+    pub truth: Option<Tensor>,
 }
 
 /// A loss term as reported: detached, in fp32, still on the device.
@@ -156,6 +159,7 @@ impl Trainer {
             step: 0,
             sync_timing: false,
             pending: vec![],
+            truth: None,
         }
     }
 
@@ -359,12 +363,16 @@ impl Trainer {
         };
         let (h, w) = (a.size()[2], a.size()[3]);
         let px = |d: Tensor| d.detach().upsample_bilinear2d([h, w], false, None, None) * w as f64;
-        let (d_l, d_r) = (px(smn.disp.left(0)), px(smn.disp.right(0)));
+        let (d_l, d_r) = match (self.cfg.loss.aux_disparity, &self.truth) {
+            (AuxDisparity::Smn, _) => (px(smn.disp.left(0)), px(smn.disp.right(0))),
+            (AuxDisparity::Truth, Some(t)) => (t.shallow_clone(), right_of_left(t)),
+            (AuxDisparity::Truth, None) => bail!("loss.aux_disparity = \"truth\": this batch has no true disparities"),
+        };
         let alpha = self.cfg.loss.alpha_aux * aux_ramp(self.opt_s.t, self.cfg.loss.aux_ramp);
         let Some(opt) = self.gan.as_mut().and_then(|g| g.opt_aux.as_mut()) else {
             bail!("step 4 needs the auxiliary loss's optimiser (loss.aux)")
         };
-        let loss = losses::aux_loss(&fb, b, &fa, a, &d_l, &d_r, alpha);
+        let loss = losses::aux_loss(&fb, b, &fa, a, &d_l, &d_r, alpha, self.cfg.loss.aux_lowpass);
         let v = descend(opt, &loss);
         rep.losses.push(("aux", v));
         Ok(())
@@ -457,6 +465,15 @@ impl Trainer {
 /// The SMN's disparities for left VIS `a` and right NIR `b` ([N,3,H,W] in [-1, 1]), without gradients.
 pub fn predict(nets: &Networks, cfg: &Config, a: &Tensor, b: &Tensor) -> Disparities {
     nets.predict(cfg.model.smn_input, a, b)
+}
+
+/// The right view's disparity from the left view's, d_r(x) = d_l(x + d_r(x)), by two fixed-point steps
+/// from d_l (exact away from depth edges; NaN where the sample falls outside the left view).
+pub fn right_of_left(d_l: &Tensor) -> Tensor {
+    let (d1, in1) = crate::warp::warp(d_l, &d_l.nan_to_num(0.0, 0.0, 0.0), 1.0);
+    let (d2, in2) = crate::warp::warp(d_l, &d1.nan_to_num(0.0, 0.0, 0.0), 1.0);
+    let inside = (in1 * in2).ge(0.5).logical_and(&d1.isfinite());
+    d2.where_self(&inside, &Tensor::full([], f64::NAN, (Kind::Float, d_l.device())))
 }
 
 /// The factor on alpha_aux after `full` full iterations (SMN steps, this one included): rising

@@ -20,6 +20,7 @@ fn defaults_are_the_papers_values() {
     assert_eq!((c.loss.alpha_ap, c.loss.alpha_ds, c.loss.alpha_lr, c.loss.alpha_aux), (1.0, 0.2, 0.1, 20.0));
     assert_eq!(c.model.eta, 0.008);
     assert_eq!((c.train.warmup_epochs, c.train.epochs), (15, 10));
+    assert_eq!((c.loss.aux_disparity, c.loss.aux_lowpass), (xstereo::config::AuxDisparity::Smn, 1));
 }
 
 #[test]
@@ -81,6 +82,8 @@ fn bad_values_are_rejected_with_the_key() {
         ("loss.ssim_window=4", "loss.ssim_window"),
         ("train.flip_prob=2.0", "train.flip_prob"),
         ("model.stn_width=-1", "model.stn_width"),
+        ("loss.aux_lowpass=0", "loss.aux_lowpass"),
+        ("loss.aux_disparity=\"gt\"", "aux_disparity"),
     ];
     for (set, needle) in cases {
         let e = format!("{:#}", Config::load(None, NONE, &[set.to_string()]).unwrap_err());

@@ -117,7 +117,7 @@ fn skip_bad_skips_unreadable_samples_and_counts_them() {
         }
     }
     let src = FolderSource::open(dir.path()).unwrap();
-    let prep = Prepare { size: (64, 64), crop: None };
+    let prep = Prepare { size: (64, 64), crop: None, truth: false };
     let skipped = AtomicUsize::new(0);
     let err = (0..6)
         .find_map(|b| load_batch(&src, &prep, 3, 1, b, false, &skipped).err())
@@ -139,7 +139,7 @@ fn folder_layout_on_the_shared_data_with_16_bit_and_grey_images() {
         let p = src.load(i).unwrap();
         assert_eq!(p.left.c, 3, "{}", p.name);
         assert_eq!(p.right.c, 1, "{}: NIR is grey", p.name);
-        let prep = Prepare { size: (128, 64), crop: Some((64, 64)) };
+        let prep = Prepare { size: (128, 64), crop: Some((64, 64)), truth: false };
         let (l, r) = prep.apply(&p, &mut xstereo::rng::Rng::new(1));
         assert_eq!((l.c, l.w, l.h, r.c, r.w, r.h), (3, 64, 64, 3, 64, 64));
     }
@@ -284,7 +284,7 @@ fn loader_order_is_reproducible_from_a_seed_and_resumes_mid_stream() {
     assert_eq!(first.len(), 9);
     // The threaded loader yields the same batches, from any start.
     let src: Arc<dyn PairSource> = Arc::new(ProceduralSource::new(10, 1, 64, 64));
-    let prep = Prepare { size: (64, 64), crop: None };
+    let prep = Prepare { size: (64, 64), crop: None, truth: false };
     let o = LoaderOptions { batch: 3, seed: 42, start: 0, workers: 2, prefetch: 2, skip_bad: false };
     let mut full = Loader::new(src.clone(), prep, o);
     let names: Vec<Vec<String>> = (0..5).map(|_| full.next_batch().unwrap().names).collect();
@@ -293,4 +293,35 @@ fn loader_order_is_reproducible_from_a_seed_and_resumes_mid_stream() {
     assert_eq!(resumed.next_batch().unwrap().names, names[4]);
     let expect: Vec<String> = a[0].iter().map(|i| src.name(*i)).collect();
     assert_eq!(names[0], expect);
+}
+
+#[test]
+fn true_disparities_follow_the_resize_and_pairs_without_them_are_refused() {
+    // Procedural scenes at 64x64 loaded at 32x32: the disparities are resized as the images and halved.
+    let src = ProceduralSource::new(2, 5, 64, 64);
+    let skipped = AtomicUsize::new(0);
+    let full =
+        load_batch(&src, &Prepare { size: (64, 64), crop: None, truth: true }, 2, 5, 0, false, &skipped).unwrap();
+    let half =
+        load_batch(&src, &Prepare { size: (32, 32), crop: None, truth: true }, 2, 5, 0, false, &skipped).unwrap();
+    let mean = |v: &[f32]| v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64;
+    let (df, dh) = (full.disp.as_ref().unwrap(), half.disp.as_ref().unwrap());
+    assert_eq!((df.len(), dh.len()), (2 * 64 * 64, 2 * 32 * 32));
+    assert!(df.iter().chain(dh).all(|v| v.is_finite() && *v > 0.0), "procedural truth is dense");
+    let ratio = mean(dh) / mean(df);
+    assert!((ratio - 0.5).abs() < 0.01, "disparity ratio {ratio}");
+    assert_eq!(full.disp_tensor(tch::Device::Cpu).unwrap().size(), [2, 1, 64, 64]);
+    // Without `truth` nothing is loaded.
+    let none =
+        load_batch(&src, &Prepare { size: (64, 64), crop: None, truth: false }, 2, 5, 0, false, &skipped).unwrap();
+    assert!(none.disp.is_none() && none.disp_tensor(tch::Device::Cpu).is_none());
+    // A folder scene without disp.pfm cannot feed loss.aux_disparity = "truth": the error names it.
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join("nodisp");
+    write_png(&s.join("left.png"), &solid(3, 16, 16, 0.2)).unwrap();
+    write_png(&s.join("right.png"), &solid(1, 16, 16, 0.2)).unwrap();
+    let src = FolderSource::open(dir.path()).unwrap();
+    let r = load_batch(&src, &Prepare { size: (16, 16), crop: None, truth: true }, 1, 1, 0, false, &skipped);
+    let e = format!("{:#}", r.err().expect("a scene without ground truth is refused"));
+    assert!(e.contains("nodisp") && e.contains("aux_disparity"), "{e}");
 }

@@ -35,7 +35,7 @@ fn deltas(n: &Networks, s: &Snap) -> (f64, f64, f64) {
 
 fn batch() -> (Tensor, Tensor) {
     let src = xstereo::data::procedural::ProceduralSource::new(4, 9, 64, 64);
-    let prep = xstereo::data::Prepare { size: (64, 64), crop: None };
+    let prep = xstereo::data::Prepare { size: (64, 64), crop: None, truth: false };
     let hb = xstereo::data::loader::load_batch(&src, &prep, 2, 9, 0, false, &Default::default()).unwrap();
     hb.to_tensors(Device::Cpu)
 }
@@ -73,6 +73,28 @@ fn each_step_changes_only_the_weights_it_owns() {
     for n in ["d", "g", "g_adv", "g_cyc", "g_rec", "smn", "smn_ap", "smn_ds", "smn_lr", "aux"] {
         assert!(names.contains(&n), "loss {n} reported: {names:?}");
     }
+}
+
+#[test]
+fn aux_with_the_true_disparity_trains_the_stn_and_needs_the_batch_truth() {
+    let cfg = tiny_with(&["loss.aux_disparity=truth", "loss.aux_lowpass=4"]);
+    let mut t = Trainer::new(&cfg, Device::Cpu, 1);
+    let src = xstereo::data::procedural::ProceduralSource::new(4, 9, 64, 64);
+    let prep = xstereo::data::Prepare::from_config(&cfg);
+    assert!(prep.truth, "the config asks the loader for the truth");
+    let hb = xstereo::data::loader::load_batch(&src, &prep, 2, 9, 0, false, &Default::default()).unwrap();
+    let (a, b) = hb.to_tensors(Device::Cpu);
+    let mut rep = StepReport::default();
+    let smn_pass = t.step_smn(&a, &b, &mut rep).unwrap();
+    let e = format!("{:#}", t.step_aux(&a, &b, &smn_pass, &mut rep).unwrap_err());
+    assert!(e.contains("aux_disparity") && e.contains("no true disparities"), "{e}");
+    t.truth = hb.disp_tensor(Device::Cpu);
+    let s = snap(&t.nets);
+    t.step_aux(&a, &b, &smn_pass, &mut rep).unwrap();
+    let (stn, disc, smn) = deltas(&t.nets, &s);
+    assert!(stn > 0.0 && disc == 0.0 && smn == 0.0, "step 4 (aux, truth): stn {stn} disc {disc} smn {smn}");
+    let aux = rep.losses.iter().find(|l| l.0 == "aux").expect("aux reported").1.double_value(&[]);
+    assert!(aux.is_finite() && aux > 0.0, "aux loss {aux}");
 }
 
 #[test]

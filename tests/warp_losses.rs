@@ -183,6 +183,51 @@ fn smn_loss_is_lowest_at_the_true_disparity_and_masks_out_of_view() {
 }
 
 #[test]
+fn low_pass_aux_loss_forgives_a_small_disparity_error_and_masks_missing_truth() {
+    let (w, h) = (64, 16);
+    let (right, left) = shifted_pair(w, h, 4.0);
+    let d = Tensor::full([1, 1, h, w], 4.0, CPU);
+    let perfect_nir = rebuild_left(&right, &d).0;
+    let perfect_vis = warp(&left, &d, 1.0).0;
+    // The disparity 1.5 px off: at full resolution the perfect translation pays for it; over 8x8 blocks
+    // the low frequencies still align, so it pays much less.
+    let off = Tensor::full([1, 1, h, w], 5.5, CPU);
+    let full = aux_loss(&perfect_nir, &right, &perfect_vis, &left, &off, &off, 1.0, 1).double_value(&[]);
+    let low = aux_loss(&perfect_nir, &right, &perfect_vis, &left, &off, &off, 1.0, 8).double_value(&[]);
+    assert!(low < 0.5 * full, "low-pass {low} against full resolution {full}");
+    // At the right disparity the low-pass loss is zero too.
+    let at_d = aux_loss(&perfect_nir, &right, &perfect_vis, &left, &d, &d, 1.0, 8).double_value(&[]);
+    assert!(at_d.abs() < 1e-6, "{at_d}");
+    // NaN disparities (no ground truth there) are masked out, not propagated.
+    let holes = d.copy();
+    let _ = holes.narrow(3, 10, 5).fill_(f64::NAN);
+    let v = aux_loss(&perfect_nir, &right, &perfect_vis, &left, &holes, &holes, 1.0, 1).double_value(&[]);
+    assert!(v.is_finite() && v.abs() < 1e-6, "{v}");
+    let noise = Tensor::rand([1, 3, h, w], CPU);
+    let v2 = aux_loss(&noise, &right, &noise, &left, &holes, &holes, 1.0, 4).double_value(&[]);
+    assert!(v2.is_finite() && v2 > 0.01, "{v2}");
+}
+
+#[test]
+fn right_disparity_from_the_left_is_exact_on_a_constant_field() {
+    let (w, h) = (32, 4);
+    let d_l = Tensor::full([1, 1, h, w], 3.0, CPU);
+    let d_r = xstereo::train::right_of_left(&d_l);
+    let v = vals(&d_r);
+    // In view (x + 3 <= w - 1, twice: x <= w - 7) it is the constant; NaN beyond the left view's edge.
+    for y in 0..h as usize {
+        for x in 0..w as usize {
+            let got = v[y * w as usize + x];
+            if x + 3 <= w as usize - 1 {
+                assert!((got - 3.0).abs() < 1e-5, "x {x}: {got}");
+            } else {
+                assert!(got.is_nan(), "x {x}: {got}");
+            }
+        }
+    }
+}
+
+#[test]
 fn aux_loss_is_zero_for_a_perfect_translation_and_disparity() {
     let (w, h) = (32, 8);
     let (right, left) = shifted_pair(w, h, 2.0);
@@ -190,10 +235,10 @@ fn aux_loss_is_zero_for_a_perfect_translation_and_disparity() {
     // The "translations" equal what the warps rebuild: the loss is zero on in-view pixels.
     let fake_nir_left = rebuild_left(&right, &d).0;
     let fake_vis_right = warp(&left, &d, 1.0).0;
-    let v = aux_loss(&fake_nir_left, &right, &fake_vis_right, &left, &d, &d, 20.0).double_value(&[]);
+    let v = aux_loss(&fake_nir_left, &right, &fake_vis_right, &left, &d, &d, 20.0, 1).double_value(&[]);
     assert!(v.abs() < 1e-6, "{v}");
     let noise = Tensor::rand([1, 3, h, w], CPU);
-    let v2 = aux_loss(&noise, &right, &noise, &left, &d, &d, 20.0).double_value(&[]);
+    let v2 = aux_loss(&noise, &right, &noise, &left, &d, &d, 20.0, 1).double_value(&[]);
     assert!(v2 > 1.0, "{v2}");
 }
 

@@ -120,6 +120,7 @@ pub fn bench_train(
         let t0 = Instant::now();
         let hb = loader.next_batch()?;
         let (a, b) = hb.to_tensors(device);
+        trainer.truth = hb.disp_tensor(device);
         let rep = trainer.train_step(&a, &b, false)?;
         sync(device);
         trainer.flush()?;

@@ -20,6 +20,8 @@ pub struct HostBatch {
     pub w: usize,
     pub left: Vec<f32>,
     pub right: Vec<f32>,
+    /// The left views' true disparities in pixels, [N, 1, H, W] (NaN: none), where `Prepare::truth`.
+    pub disp: Option<Vec<f32>>,
     pub names: Vec<String>,
 }
 
@@ -29,6 +31,12 @@ impl HostBatch {
         let shape = [self.n as i64, 3, self.h as i64, self.w as i64];
         let t = |v: &Vec<f32>| tch::Tensor::from_slice(v).view(shape).to_device(device) * 2.0 - 1.0;
         (t(&self.left), t(&self.right))
+    }
+
+    /// The true disparities [N, 1, H, W] in pixels on `device` (NaN where none), where loaded.
+    pub fn disp_tensor(&self, device: tch::Device) -> Option<tch::Tensor> {
+        let shape = [self.n as i64, 1, self.h as i64, self.w as i64];
+        self.disp.as_ref().map(|d| tch::Tensor::from_slice(d).view(shape).to_device(device))
     }
 }
 
@@ -65,6 +73,7 @@ pub fn load_batch(
         w,
         left: Vec::with_capacity(batch * 3 * h * w),
         right: Vec::with_capacity(batch * 3 * h * w),
+        disp: prep.truth.then(|| Vec::with_capacity(batch * h * w)),
         names: vec![],
     };
     let len = src.len();
@@ -82,10 +91,20 @@ pub fn load_batch(
                 Err(e) => return Err(e.context(format!("loading sample {} ({})", i, src.name(i)))),
             }
         };
+        if prep.truth && pair.disp.is_none() {
+            anyhow::bail!(
+                "loss.aux_disparity = \"truth\" needs ground truth, and sample {} ({}) has none",
+                i,
+                src.name(i)
+            );
+        }
         let mut rng = Rng::derive(seed, &[b, t as u64, 0xC409]);
-        let (l, r) = prep.apply(&pair, &mut rng);
+        let (l, r, d) = prep.apply_with_truth(&pair, &mut rng);
         hb.left.extend_from_slice(&l.data);
         hb.right.extend_from_slice(&r.data);
+        if let (Some(all), Some(d)) = (hb.disp.as_mut(), d) {
+            all.extend_from_slice(&d.data);
+        }
         hb.names.push(pair.name);
     }
     Ok(hb)

@@ -65,17 +65,20 @@ pub fn check_pair(p: &RawPair) -> Result<()> {
     Ok(())
 }
 
-/// How every training sample is prepared: resize to `size`, then (optionally) a random `crop`.
+/// How every training sample is prepared: resize to `size`, then (optionally) a random `crop`; with
+/// `truth`, the ground-truth disparity too (for `loss.aux_disparity = "truth"`).
 #[derive(Debug, Clone, Copy)]
 pub struct Prepare {
     pub size: (usize, usize),
     pub crop: Option<(usize, usize)>,
+    pub truth: bool,
 }
 
 impl Prepare {
     pub fn from_config(cfg: &Config) -> Self {
         let crop = (cfg.data.crop_width > 0).then_some((cfg.data.crop_width as usize, cfg.data.crop_height as usize));
-        Prepare { size: (cfg.data.width as usize, cfg.data.height as usize), crop }
+        let truth = cfg.loss.aux && cfg.loss.aux_disparity == crate::config::AuxDisparity::Truth;
+        Prepare { size: (cfg.data.width as usize, cfg.data.height as usize), crop, truth }
     }
 
     pub fn out_size(&self) -> (usize, usize) {
@@ -85,16 +88,35 @@ impl Prepare {
     /// Left and right as 3-channel images of `out_size()`; the crop window is the same in both views
     /// (a crop keeps the horizontal epipolar geometry and the disparities).
     pub fn apply(&self, p: &RawPair, rng: &mut Rng) -> (Image, Image) {
+        let (l, r, _) = self.apply_with_truth(p, rng);
+        (l, r)
+    }
+
+    /// As `apply`, and where `truth` is set the left view's true disparity in pixels of the output
+    /// (resized as the images, its values times the width ratio; NaN where the data has none, which
+    /// includes pairs without ground truth).
+    pub fn apply_with_truth(&self, p: &RawPair, rng: &mut Rng) -> (Image, Image, Option<Image>) {
         let (w, h) = self.size;
         let l = p.left.to_rgb().resize(w, h);
         let r = p.right.to_rgb().resize(w, h);
+        let d = self.truth.then(|| match &p.disp {
+            Some(d) => {
+                let valid = |v: f32| if v.is_finite() && v > 0.0 { v } else { f32::NAN };
+                let data = d.data.iter().step_by(d.channels.max(1)).map(|&v| valid(v)).collect();
+                let mut img = Image { c: 1, h: d.h, w: d.w, data }.resize(w, h);
+                let ratio = w as f32 / d.w as f32;
+                img.data.iter_mut().for_each(|v| *v *= ratio);
+                img
+            }
+            None => Image { c: 1, h, w, data: vec![f32::NAN; w * h] },
+        });
         match self.crop {
             Some((cw, ch)) => {
                 let x0 = rng.below(w - cw + 1);
                 let y0 = rng.below(h - ch + 1);
-                (l.crop(x0, y0, cw, ch), r.crop(x0, y0, cw, ch))
+                (l.crop(x0, y0, cw, ch), r.crop(x0, y0, cw, ch), d.map(|d| d.crop(x0, y0, cw, ch)))
             }
-            None => (l, r),
+            None => (l, r, d),
         }
     }
 }
