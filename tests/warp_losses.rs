@@ -218,7 +218,7 @@ fn right_disparity_from_the_left_is_exact_on_a_constant_field() {
     for y in 0..h as usize {
         for x in 0..w as usize {
             let got = v[y * w as usize + x];
-            if x + 3 <= w as usize - 1 {
+            if x + 3 < w as usize {
                 assert!((got - 3.0).abs() < 1e-5, "x {x}: {got}");
             } else {
                 assert!(got.is_nan(), "x {x}: {got}");
