@@ -148,6 +148,8 @@ pub struct ModelConfig {
     pub grey_nir: bool,
     /// The STN decoders' x2 upsampling: `transpose` (the paper's) or `resize`.
     pub stn_upsample: Upsample,
+    /// A per-pixel colour path (1x1 MLP of the input) beside each cross-spectral translation (ours).
+    pub stn_colour_path: bool,
 }
 
 impl Default for ModelConfig {
@@ -163,6 +165,7 @@ impl Default for ModelConfig {
             smn_input: SmnInput::Concat,
             grey_nir: false,
             stn_upsample: Upsample::Transpose,
+            stn_colour_path: false,
         }
     }
 }

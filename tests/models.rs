@@ -50,6 +50,42 @@ fn shapes_of_every_network_at_tiny_sizes() {
 }
 
 #[test]
+fn the_colour_path_adds_a_per_pixel_map_to_translations_but_not_to_reconstructions() {
+    for translator in ["fcyclegan", "cyclegan"] {
+        let t = format!("model.translator=\"{translator}\"");
+        let plain = Networks::new(&tiny_with(&[&t, "model.grey_nir=true"]), Device::Cpu);
+        let with = Networks::new(&tiny_with(&[&t, "model.grey_nir=true", "model.stn_colour_path=true"]), Device::Cpu);
+        let names: Vec<String> =
+            with.stn_vs.variables().into_keys().filter(|k| k.contains("p_ab") || k.contains("p_ba")).collect();
+        assert_eq!(names.len(), 12, "two paths of three 1x1 convolutions (weight, bias): {names:?}");
+        // The same deep weights in both: then the outputs differ only by the colour path.
+        tch::no_grad(|| {
+            let src = plain.stn_vs.variables();
+            for (k, v) in with.stn_vs.variables() {
+                if let Some(s) = src.get(&k) {
+                    let mut v = v;
+                    v.copy_(s);
+                }
+            }
+        });
+        let x = Tensor::rand([2, 3, 32, 32], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+        let (sp, sw) = (plain.stn().unwrap(), with.stn().unwrap());
+        let d = |a: &Tensor, b: &Tensor| (a - b).abs().max().double_value(&[]);
+        let (fb_p, fb_w) = (sp.to_b(&x), sw.to_b(&x));
+        assert!(d(&fb_p, &fb_w) > 0.0, "{translator}: the path changes the fake NIR");
+        assert!(d(&fb_p, &fb_w) < 0.1, "{translator}: and starts small (N(0, 0.02) weights)");
+        let both = sw.translate_both(&x, &x);
+        assert!(d(&both.0, &fb_w) < 1e-5 && d(&both.1, &sw.to_a(&x)) < 1e-5, "{translator}: batched = single");
+        let (gp, gw) = (sp.gan_forward(&x, &x), sw.gan_forward(&x, &x));
+        assert!(d(&gw.fake_b, &fb_w) < 1e-5, "{translator}: the GAN pass's fake is the same translation");
+        if let (Some(rp), Some(rw)) = (&gp.rec, &gw.rec) {
+            assert!(d(&rp.0, &rw.0) < 1e-6 && d(&rp.1, &rw.1) < 1e-6, "reconstructions do not use the path");
+        }
+        assert!(d(&gp.cyc_a, &gw.cyc_a) > 0.0, "{translator}: cycles go through the path twice");
+    }
+}
+
+#[test]
 fn paper_preset_parameter_counts_match_the_layer_tables() {
     let nets = Networks::new(&Config::default(), Device::Cpu);
     // F: c7s1-64 (3->64, 7x7), d128 (3x3), d256 (3x3), 4 residual blocks of two 3x3 256->256 convs.

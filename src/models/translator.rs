@@ -5,6 +5,12 @@
 //! F = c7s1-64, d128, d256, 4 residual blocks; G = 4 residual blocks, u128, u64, c7s1-3, tanh.
 //! The plain CycleGAN of the "STN + SMN" ablation has two full generators G_AB, G_BA (9 residual
 //! blocks, no shared encoder) behind the same interface.
+//!
+//! `model.stn_colour_path` (ours, off in the paper preset) adds to each cross-spectral translation a
+//! per-pixel path: a 1x1-convolution MLP of the input image (3 -> 16 -> 16 -> out), summed with the
+//! decoder's logits before the tanh. It can represent any smooth colour map from the first iterations,
+//! which the instance-normalised ResNet path (it normalises away each image's absolute levels) learns
+//! slowly; reconstructions (same spectrum) do not use it.
 
 use super::layers::{ch, gauss_conv, gauss_upconv, instance_norm, Conv, NarrowConv, ResBlock};
 use crate::config::{ModelConfig, Translator, Upsample};
@@ -95,8 +101,9 @@ impl Decoder {
     }
 }
 
-impl Module for Decoder {
-    fn forward(&self, x: &Tensor) -> Tensor {
+impl Decoder {
+    /// The output before the tanh.
+    pub fn logits(&self, x: &Tensor) -> Tensor {
         let mut y = x.shallow_clone();
         for r in &self.res {
             y = r.forward(&y);
@@ -104,12 +111,48 @@ impl Module for Decoder {
         y = instance_norm(&self.u1.forward(&y)).relu();
         // Padding before the ReLU (the same values), so that the ReLU and the head keep one tensor.
         y = instance_norm(&self.u2.forward(&y)).reflection_pad2d([3, 3, 3, 3]).relu();
-        let img = self.out.forward(&y).tanh();
-        if img.size()[1] == 1 {
-            img.repeat([1, 3, 1, 1])
-        } else {
-            img
+        self.out.forward(&y)
+    }
+}
+
+/// tanh of the logits, one channel replicated to three.
+fn image(logits: &Tensor) -> Tensor {
+    let img = logits.tanh();
+    if img.size()[1] == 1 {
+        img.repeat([1, 3, 1, 1])
+    } else {
+        img
+    }
+}
+
+impl Module for Decoder {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        image(&self.logits(x))
+    }
+}
+
+/// The per-pixel colour path of `model.stn_colour_path`: 1x1 convolutions 3 -> 16 -> 16 -> out, ReLU
+/// between, N(0, 0.02) weights and zero biases (so it starts near zero, adding nothing).
+#[derive(Debug)]
+pub struct ColourPath {
+    c1: Conv,
+    c2: Conv,
+    c3: Conv,
+}
+
+impl ColourPath {
+    pub fn new(p: nn::Path, out_ch: i64) -> Self {
+        ColourPath {
+            c1: gauss_conv(&p / "c1", 3, 16, 1, 1, 0),
+            c2: gauss_conv(&p / "c2", 16, 16, 1, 1, 0),
+            c3: gauss_conv(&p / "c3", 16, out_ch, 1, 1, 0),
         }
+    }
+}
+
+impl Module for ColourPath {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        self.c3.forward(&self.c2.forward(&self.c1.forward(x).relu()).relu())
     }
 }
 
@@ -135,6 +178,8 @@ pub struct GanOutputs {
 #[derive(Debug)]
 pub struct SpectralTranslator {
     kind: Kind,
+    /// The colour paths A -> B and B -> A (`model.stn_colour_path`).
+    paths: Option<(ColourPath, ColourPath)>,
     /// The kind the layers compute in (`train.precision`): inputs are cast to it on the way in and
     /// every image comes out in fp32.
     pub compute: tch::Kind,
@@ -164,7 +209,8 @@ impl SpectralTranslator {
             },
             Translator::None => return None,
         };
-        Some(SpectralTranslator { kind, compute: tch::Kind::Float })
+        let paths = m.stn_colour_path.then(|| (ColourPath::new(p / "p_ab", nir_ch), ColourPath::new(p / "p_ba", 3)));
+        Some(SpectralTranslator { kind, paths, compute: tch::Kind::Float })
     }
 
     pub fn is_fcycle(&self) -> bool {
@@ -186,20 +232,30 @@ impl SpectralTranslator {
         fp32(&self.a_of(&self.input(x)))
     }
 
+    /// A translation's image from its decoder's logits and the input image `x` it translates.
+    fn translated(&self, logits: Tensor, x: &Tensor, to_b: bool) -> Tensor {
+        match &self.paths {
+            Some((ab, ba)) => image(&(logits + if to_b { ab.forward(x) } else { ba.forward(x) })),
+            None => image(&logits),
+        }
+    }
+
     /// `to_b` in the compute kind.
     fn b_of(&self, x: &Tensor) -> Tensor {
-        match &self.kind {
-            Kind::FCycle { f, g_b, .. } => g_b.forward(&f.forward(x)),
-            Kind::Cycle { g_ab, .. } => g_ab.1.forward(&g_ab.0.forward(x)),
-        }
+        let logits = match &self.kind {
+            Kind::FCycle { f, g_b, .. } => g_b.logits(&f.forward(x)),
+            Kind::Cycle { g_ab, .. } => g_ab.1.logits(&g_ab.0.forward(x)),
+        };
+        self.translated(logits, x, true)
     }
 
     /// `to_a` in the compute kind.
     fn a_of(&self, x: &Tensor) -> Tensor {
-        match &self.kind {
-            Kind::FCycle { f, g_a, .. } => g_a.forward(&f.forward(x)),
-            Kind::Cycle { g_ba, .. } => g_ba.1.forward(&g_ba.0.forward(x)),
-        }
+        let logits = match &self.kind {
+            Kind::FCycle { f, g_a, .. } => g_a.logits(&f.forward(x)),
+            Kind::Cycle { g_ba, .. } => g_ba.1.logits(&g_ba.0.forward(x)),
+        };
+        self.translated(logits, x, false)
     }
 
     /// Both translations at once, (A -> B of `a`, B -> A of `b`). F-cycleGAN encodes both views in one
@@ -210,7 +266,10 @@ impl SpectralTranslator {
             Kind::FCycle { f, g_a, g_b } => {
                 let n = a.size()[0];
                 let x = f.forward(&Tensor::cat(&[&a, &b], 0));
-                (g_b.forward(&x.narrow(0, 0, n)), g_a.forward(&x.narrow(0, n, n)))
+                (
+                    self.translated(g_b.logits(&x.narrow(0, 0, n)), &a, true),
+                    self.translated(g_a.logits(&x.narrow(0, n, n)), &b, false),
+                )
             }
             Kind::Cycle { .. } => (self.b_of(&a), self.a_of(&b)),
         };
@@ -226,13 +285,13 @@ impl SpectralTranslator {
                 let n = a.size()[0];
                 let x = f.forward(&Tensor::cat(&[a, b], 0)); // [X_A; X_B]
                 let (x_a, x_b) = (x.narrow(0, 0, n), x.narrow(0, n, n));
-                let ga = g_a.forward(&Tensor::cat(&[&x_b, &x_a], 0)); // [fake A; rec A]
-                let gb = g_b.forward(&x); // [fake B; rec B]
-                let (fake_a, rec_a) = (ga.narrow(0, 0, n), ga.narrow(0, n, n));
-                let (fake_b, rec_b) = (gb.narrow(0, 0, n), gb.narrow(0, n, n));
+                let ga = g_a.logits(&Tensor::cat(&[&x_b, &x_a], 0)); // [fake A; rec A]
+                let gb = g_b.logits(&x); // [fake B; rec B]
+                let (fake_a, rec_a) = (self.translated(ga.narrow(0, 0, n), b, false), image(&ga.narrow(0, n, n)));
+                let (fake_b, rec_b) = (self.translated(gb.narrow(0, 0, n), a, true), image(&gb.narrow(0, n, n)));
                 let y = f.forward(&Tensor::cat(&[&fake_b, &fake_a], 0)); // [X_B fake; X_A fake]
-                let cyc_a = g_a.forward(&y.narrow(0, 0, n));
-                let cyc_b = g_b.forward(&y.narrow(0, n, n));
+                let cyc_a = self.translated(g_a.logits(&y.narrow(0, 0, n)), &fake_b, false);
+                let cyc_b = self.translated(g_b.logits(&y.narrow(0, n, n)), &fake_a, true);
                 GanOutputs { fake_a, fake_b, cyc_a, cyc_b, rec: Some((rec_a, rec_b)) }
             }
             Kind::Cycle { .. } => {
