@@ -72,16 +72,25 @@ fn the_colour_path_adds_a_per_pixel_map_to_translations_but_not_to_reconstructio
         let (sp, sw) = (plain.stn().unwrap(), with.stn().unwrap());
         let d = |a: &Tensor, b: &Tensor| (a - b).abs().max().double_value(&[]);
         let (fb_p, fb_w) = (sp.to_b(&x), sw.to_b(&x));
-        assert!(d(&fb_p, &fb_w) > 0.0, "{translator}: the path changes the fake NIR");
-        assert!(d(&fb_p, &fb_w) < 0.1, "{translator}: and starts small (N(0, 0.02) weights)");
+        assert!(d(&fb_p, &fb_w) < 1e-6, "{translator}: the path starts adding nothing (zero output layer)");
+        // Give its output layer weights: now the fake NIR differs.
+        tch::no_grad(|| {
+            for (k, mut v) in with.stn_vs.variables() {
+                if k.contains("c3") && (k.contains("p_ab") || k.contains("p_ba")) {
+                    let _ = v.fill_(0.05);
+                }
+            }
+        });
+        let fb_w = sw.to_b(&x);
+        assert!(d(&fb_p, &fb_w) > 1e-3, "{translator}: the path changes the fake NIR");
         let both = sw.translate_both(&x, &x);
         assert!(d(&both.0, &fb_w) < 1e-5 && d(&both.1, &sw.to_a(&x)) < 1e-5, "{translator}: batched = single");
         let (gp, gw) = (sp.gan_forward(&x, &x), sw.gan_forward(&x, &x));
         assert!(d(&gw.fake_b, &fb_w) < 1e-5, "{translator}: the GAN pass's fake is the same translation");
+        assert!(d(&gp.cyc_a, &gw.cyc_a) > 0.0, "{translator}: cycles go through the path");
         if let (Some(rp), Some(rw)) = (&gp.rec, &gw.rec) {
             assert!(d(&rp.0, &rw.0) < 1e-6 && d(&rp.1, &rw.1) < 1e-6, "reconstructions do not use the path");
         }
-        assert!(d(&gp.cyc_a, &gw.cyc_a) > 0.0, "{translator}: cycles go through the path twice");
     }
 }
 

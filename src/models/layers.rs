@@ -45,7 +45,7 @@ impl Module for Conv {
     }
 }
 
-fn conv(p: nn::Path, cin: i64, cout: i64, k: i64, cfg: nn::ConvConfig) -> Conv {
+pub fn conv(p: nn::Path, cin: i64, cout: i64, k: i64, cfg: nn::ConvConfig) -> Conv {
     let (stride, padding) = (cfg.stride, cfg.padding);
     let c = nn::conv2d(p, cin, cout, k, cfg);
     Conv { ws: c.ws, bs: c.bs, stride, padding, output_padding: 0, transposed: false }

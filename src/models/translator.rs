@@ -12,7 +12,7 @@
 //! which the instance-normalised ResNet path (it normalises away each image's absolute levels) learns
 //! slowly; reconstructions (same spectrum) do not use it.
 
-use super::layers::{ch, gauss_conv, gauss_upconv, instance_norm, Conv, NarrowConv, ResBlock};
+use super::layers::{ch, conv, gauss_conv, gauss_upconv, instance_norm, kaiming_conv, Conv, NarrowConv, ResBlock};
 use crate::config::{ModelConfig, Translator, Upsample};
 use tch::nn::{self, Module};
 use tch::Tensor;
@@ -132,7 +132,9 @@ impl Module for Decoder {
 }
 
 /// The per-pixel colour path of `model.stn_colour_path`: 1x1 convolutions 3 -> 16 -> 16 -> out, ReLU
-/// between, N(0, 0.02) weights and zero biases (so it starts near zero, adding nothing).
+/// between; Kaiming-normal hidden layers and a zero output layer, so that it starts adding exactly
+/// nothing while its features are already of unit scale (with N(0, 0.02) weights throughout, Adam's
+/// steps of 2e-4 would take thousands of iterations to give it any weight).
 #[derive(Debug)]
 pub struct ColourPath {
     c1: Conv,
@@ -143,11 +145,17 @@ pub struct ColourPath {
 impl ColourPath {
     pub fn new(p: nn::Path, out_ch: i64) -> Self {
         ColourPath {
-            c1: gauss_conv(&p / "c1", 3, 16, 1, 1, 0),
-            c2: gauss_conv(&p / "c2", 16, 16, 1, 1, 0),
-            c3: gauss_conv(&p / "c3", 16, out_ch, 1, 1, 0),
+            c1: kaiming_conv(&p / "c1", 3, 16, 1, 1),
+            c2: kaiming_conv(&p / "c2", 16, 16, 1, 1),
+            c3: zero_conv(&p / "c3", 16, out_ch),
         }
     }
+}
+
+/// A 1x1 convolution with zero weights and biases.
+fn zero_conv(p: nn::Path, cin: i64, cout: i64) -> Conv {
+    let cfg = nn::ConvConfig { ws_init: nn::Init::Const(0.0), bs_init: nn::Init::Const(0.0), ..Default::default() };
+    conv(p, cin, cout, 1, cfg)
 }
 
 impl Module for ColourPath {
