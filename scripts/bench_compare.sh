@@ -30,12 +30,14 @@ echo "machine: $(lscpu | sed -n 's/^Model name: *//p' | head -1), $(nproc) cores
 lines=()
 for r in "${runs[@]}"; do
   read -r cfg size batch iters warm <<< "$r"
-  read -r sw mw pool up grey < <("$py" - "$cfg" <<'PY'
+  # The last field takes the rest of the line: the reference's flags for the config's model switches.
+  read -r sw mw pool up flags < <("$py" - "$cfg" <<'PY'
 import sys, tomllib
 c = tomllib.load(open(sys.argv[1], "rb"))
 m, l = c.get("model", {}), c.get("loss", {})
+flags = [f for f, on in (("--grey-nir", m.get("grey_nir", False)), ("--colour-path", m.get("stn_colour_path", False))) if on]
 print(m.get("stn_width", 1.0), m.get("smn_width", 1.0), l.get("pool_size", 50), m.get("stn_upsample", "transpose"),
-      "--grey-nir" if m.get("grey_nir", False) else "")
+      " ".join(flags))
 PY
 )
   rs=$(target/release/xstereo bench --config "$cfg" --size "$size" --set "train.batch=$batch" --set "train.precision=$precision" \
@@ -43,8 +45,8 @@ PY
   echo "xstereo $cfg $size batch $batch: $rs"
   pts=()
   for s4 in keep recompute; do
-    # shellcheck disable=SC2086  # $grey is empty or one flag
-    pt=$("$py" -W ignore scripts/pytorch_reference.py --width "$sw" --smn-width "$mw" --pool "$pool" --upsample "$up" $grey \
+    # shellcheck disable=SC2086  # $flags is empty or whole flags
+    pt=$("$py" -W ignore scripts/pytorch_reference.py --width "$sw" --smn-width "$mw" --pool "$pool" --upsample "$up" $flags \
          --size "$size" --batch "$batch" --iters "$iters" --warmup "$warm" --threads "$threads" --step4 "$s4" --precision "$precision")
     echo "pytorch ($s4) $cfg $size batch $batch: $pt"
     pts+=("$pt")

@@ -14,6 +14,8 @@ write for this iteration, so that a ratio against it means something:
 - in-place ReLU / LeakyReLU wherever autograd allows it (after convolutions and instance norms, whose
   backward does not need their output);
 - zero_grad(set_to_none=True) (PyTorch 2's default), inference under torch.inference_mode();
+- `--colour-path` (`model.stn_colour_path`): a 1x1-convolution MLP of the input added to each
+  cross-spectral translation's logits (cycles included, reconstructions not);
 - `--precision bf16`: torch.autocast(bfloat16) around the networks, outputs cast to fp32 for the losses
   (what xstereo's `train.precision = "bf16"` does).
 Run it with the PyTorch that libtorch comes from:
@@ -76,11 +78,22 @@ class Dec(nn.Module):
         s.u1, s.u2 = up_layer(c, b, up), up_layer(b, a, up)
         s.out = nn.Conv2d(a, out_ch, 7)
 
-    def forward(s, x):
+    def forward(s, x, extra=None):
         y = Fn.relu(inorm(s.u1(s.res(x))), inplace=True)
         y = Fn.relu(inorm(s.u2(y)), inplace=True)
-        img = torch.tanh(s.out(Fn.pad(y, (3, 3, 3, 3), "reflect"))).float()
+        logits = s.out(Fn.pad(y, (3, 3, 3, 3), "reflect"))
+        img = torch.tanh(logits if extra is None else logits + extra).float()
         return img.expand(-1, 3, -1, -1) if img.shape[1] == 1 else img
+
+
+class ColourPath(nn.Module):
+    """`model.stn_colour_path`: 1x1 convolutions 3 -> 16 -> 16 -> out added to a translation's logits."""
+    def __init__(s, out_ch):
+        super().__init__()
+        s.c1, s.c2, s.c3 = nn.Conv2d(3, 16, 1), nn.Conv2d(16, 16, 1), nn.Conv2d(16, out_ch, 1)
+
+    def forward(s, x):
+        return s.c3(Fn.relu(s.c2(Fn.relu(s.c1(x), inplace=True)), inplace=True))
 
 
 class PatchGan(nn.Module):
@@ -224,6 +237,7 @@ def main():
     ap.add_argument("--precision", choices=["fp32", "bf16"], default="fp32")
     ap.add_argument("--upsample", choices=["transpose", "resize"], default="transpose", help="model.stn_upsample")
     ap.add_argument("--grey-nir", action="store_true", help="model.grey_nir: G_B outputs one channel, replicated")
+    ap.add_argument("--colour-path", action="store_true", help="model.stn_colour_path: a 1x1 MLP of the input per translation")
     a = ap.parse_args()
     dev = torch.device(a.device)
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
@@ -239,9 +253,15 @@ def main():
     for m in (F, GA, GB, DA, DB):
         m.apply(gauss)
     S = DispNet(12, sw)
-    for m in (F, GA, GB, DA, DB, S):
-        m.to(dev)
+    # The colour paths (or none): PB(x) is added to G_B's logits of x's translation, PA(x) to G_A's.
+    PB, PA = (ColourPath(1 if a.grey_nir else 3), ColourPath(3)) if a.colour_path else (None, None)
+    path = lambda P, x: P(x) if P is not None else None
+    for m in (F, GA, GB, DA, DB, S, PB, PA):
+        if m is not None:
+            m.to(dev)
     stn = list(F.parameters()) + list(GA.parameters()) + list(GB.parameters())
+    if a.colour_path:
+        stn += list(PB.parameters()) + list(PA.parameters())
     opt_d = torch.optim.Adam(list(DA.parameters()) + list(DB.parameters()), 2e-4, betas=(0.5, 0.999))
     opt_g = torch.optim.Adam(stn, 2e-4, betas=(0.5, 0.999))
     opt_s = torch.optim.Adam(S.parameters(), 2e-4, betas=(0.9, 0.999))
@@ -261,8 +281,8 @@ def main():
         ai, bi = flip(A), flip(B)
         with cast:
             xa, xb = F(ai), F(bi)
-            fb, fa = GB(xa), GA(xb)
-            ca, cb = GA(F(fb)), GB(F(fa))
+            fb, fa = GB(xa, path(PB, ai)), GA(xb, path(PA, bi))
+            ca, cb = GA(F(fb), path(PA, fb)), GB(F(fa), path(PB, fa))
             ra, rb = GA(xa), GB(xb)
         # Step 1
         opt_d.zero_grad(set_to_none=True)
@@ -288,7 +308,7 @@ def main():
         del xa, xb, fb, fa, ca, cb, ra, rb, lg, adv
         sync(); t1 = time.perf_counter(); s2 = t1 - tt; tt = t1
         # Step 3
-        translate = lambda: (GB(F(A)), GA(F(B)))
+        translate = lambda: (GB(F(A), path(PB, A)), GA(F(B), path(PA, B)))
         with cast:
             if a.step4 == "keep":
                 fbl, far = translate()
@@ -328,7 +348,8 @@ def main():
             t0 = time.perf_counter()
             n = A1.shape[0]
             xab = F(torch.cat([A1, B1], 0))  # both views through F in one batch, as xstereo
-            x = torch.cat([inorm(torch.cat([A1, GB(xab[:n])], 1)), inorm(torch.cat([GA(xab[n:]), B1], 1))], 1)
+            fb1, fa1 = GB(xab[:n], path(PB, A1)), GA(xab[n:], path(PA, B1))
+            x = torch.cat([inorm(torch.cat([A1, fb1], 1)), inorm(torch.cat([fa1, B1], 1))], 1)
             d = Fn.interpolate(S(x)[0][:, 0:1], size=(h, w), mode="bilinear", align_corners=False) * w
             d.cpu()
             if it >= a.warmup:
@@ -341,6 +362,7 @@ def main():
         "peak_gpu_mib": torch.cuda.max_memory_reserved() / 2**20 if dev.type == "cuda" else None,
         "size": f"{w}x{h}", "batch": a.batch, "threads": torch.get_num_threads(), "device": a.device, "iters": a.iters,
         "step4": a.step4, "precision": a.precision, "upsample": a.upsample, "grey_nir": a.grey_nir,
+        "colour_path": a.colour_path,
     }))
 
 
