@@ -182,13 +182,20 @@ fn smn_loss_is_lowest_at_the_true_disparity_and_masks_out_of_view() {
     }
 }
 
+/// A pair shifted by `d` px, the constant disparity field `d`, and the two translations the aux loss's
+/// warps rebuild exactly (fake NIR of the left view, fake VIS of the right view).
+fn perfect_aux_inputs(w: i64, h: i64, d: f64) -> (Tensor, Tensor, Tensor, Tensor, Tensor) {
+    let (right, left) = shifted_pair(w, h, d);
+    let disp = Tensor::full([1, 1, h, w], d, CPU);
+    let fake_nir_left = rebuild_left(&right, &disp).0;
+    let fake_vis_right = warp(&left, &disp, 1.0).0;
+    (right, left, disp, fake_nir_left, fake_vis_right)
+}
+
 #[test]
 fn low_pass_aux_loss_forgives_a_small_disparity_error_and_masks_missing_truth() {
     let (w, h) = (64, 16);
-    let (right, left) = shifted_pair(w, h, 4.0);
-    let d = Tensor::full([1, 1, h, w], 4.0, CPU);
-    let perfect_nir = rebuild_left(&right, &d).0;
-    let perfect_vis = warp(&left, &d, 1.0).0;
+    let (right, left, d, perfect_nir, perfect_vis) = perfect_aux_inputs(w, h, 4.0);
     // The disparity 1.5 px off: at full resolution the perfect translation pays for it; over 8x8 blocks
     // the low frequencies still align, so it pays much less.
     let off = Tensor::full([1, 1, h, w], 5.5, CPU);
@@ -230,11 +237,8 @@ fn right_disparity_from_the_left_is_exact_on_a_constant_field() {
 #[test]
 fn aux_loss_is_zero_for_a_perfect_translation_and_disparity() {
     let (w, h) = (32, 8);
-    let (right, left) = shifted_pair(w, h, 2.0);
-    let d = Tensor::full([1, 1, h, w], 2.0, CPU);
     // The "translations" equal what the warps rebuild: the loss is zero on in-view pixels.
-    let fake_nir_left = rebuild_left(&right, &d).0;
-    let fake_vis_right = warp(&left, &d, 1.0).0;
+    let (right, left, d, fake_nir_left, fake_vis_right) = perfect_aux_inputs(w, h, 2.0);
     let v = aux_loss(&fake_nir_left, &right, &fake_vis_right, &left, &d, &d, 20.0, 1).double_value(&[]);
     assert!(v.abs() < 1e-6, "{v}");
     let noise = Tensor::rand([1, 3, h, w], CPU);

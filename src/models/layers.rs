@@ -45,7 +45,7 @@ impl Module for Conv {
     }
 }
 
-pub fn conv(p: nn::Path, cin: i64, cout: i64, k: i64, cfg: nn::ConvConfig) -> Conv {
+fn conv(p: nn::Path, cin: i64, cout: i64, k: i64, cfg: nn::ConvConfig) -> Conv {
     let (stride, padding) = (cfg.stride, cfg.padding);
     let c = nn::conv2d(p, cin, cout, k, cfg);
     Conv { ws: c.ws, bs: c.bs, stride, padding, output_padding: 0, transposed: false }
@@ -92,6 +92,12 @@ pub fn kaiming_conv(p: nn::Path, cin: i64, cout: i64, k: i64, stride: i64) -> Co
         ..Default::default()
     };
     conv(p, cin, cout, k, cfg)
+}
+
+/// A 1x1 convolution with zero weights and biases: the output layer of the translator's colour path.
+pub fn zero_conv(p: nn::Path, cin: i64, cout: i64) -> Conv {
+    let cfg = nn::ConvConfig { ws_init: Init::Const(0.0), bs_init: Init::Const(0.0), ..Default::default() };
+    conv(p, cin, cout, 1, cfg)
 }
 
 /// DispNet's prediction layers pr_k (3x3 -> 2 channels): Kaiming-normal weights (unscaled) and biases

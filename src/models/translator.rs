@@ -12,7 +12,7 @@
 //! which the instance-normalised ResNet path (it normalises away each image's absolute levels) learns
 //! slowly; reconstructions (same spectrum) do not use it.
 
-use super::layers::{ch, conv, gauss_conv, gauss_upconv, instance_norm, kaiming_conv, Conv, NarrowConv, ResBlock};
+use super::layers::{ch, gauss_conv, gauss_upconv, instance_norm, kaiming_conv, zero_conv, Conv, NarrowConv, ResBlock};
 use crate::config::{ModelConfig, Translator, Upsample};
 use tch::nn::{self, Module};
 use tch::Tensor;
@@ -150,12 +150,6 @@ impl ColourPath {
             c3: zero_conv(&p / "c3", 16, out_ch),
         }
     }
-}
-
-/// A 1x1 convolution with zero weights and biases.
-fn zero_conv(p: nn::Path, cin: i64, cout: i64) -> Conv {
-    let cfg = nn::ConvConfig { ws_init: nn::Init::Const(0.0), bs_init: nn::Init::Const(0.0), ..Default::default() };
-    conv(p, cin, cout, 1, cfg)
 }
 
 impl Module for ColourPath {
