@@ -3,9 +3,10 @@
 # same networks, sizes, batch, threads and precision, timed in the same run, one after the other.
 # With no size given it runs the three sizes of issue 15: 128x128 batch 4 at the cpu-small widths,
 # 256x192 batch 1 and 512x384 batch 1 at the paper's widths. PyTorch runs twice per size, with step 4
-# keeping step 3's translation graph and with step 4 recomputing it; each ratio is taken against the
-# better of the two for that figure (the strongest baseline). Prints the JSON lines, then a Markdown
-# table of ratios (xstereo / PyTorch; below 1 is faster or smaller).
+# keeping step 3's translation graph and with step 4 recomputing it; the iteration, inference and peak
+# ratios are taken against the better of the two for that figure (the strongest baseline), the step
+# ratios against `keep`, xstereo's own order (recompute moves a translation pass from step 3 to step 4).
+# Prints the JSON lines, then a Markdown table of ratios (xstereo / PyTorch; below 1 is faster or smaller).
 # Usage: scripts/bench_compare.sh [--precision fp32|bf16] [--threads N] [CONFIG WxH BATCH [ITERS] [WARMUP]]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -36,6 +37,7 @@ import sys, tomllib
 c = tomllib.load(open(sys.argv[1], "rb"))
 m, l = c.get("model", {}), c.get("loss", {})
 flags = [f for f, on in (("--grey-nir", m.get("grey_nir", False)), ("--colour-path", m.get("stn_colour_path", False))) if on]
+flags += ["--supervision", l.get("supervision", "nir")]
 print(m.get("stn_width", 1.0), m.get("smn_width", 1.0), l.get("pool_size", 50), m.get("stn_upsample", "transpose"),
       " ".join(flags))
 PY
@@ -64,6 +66,8 @@ for line in sys.stdin:
     cell = lambda x, y, unit: f"{x / y:.2f} ({x:.3g} / {y:.3g} {unit})"
     row = [cell(r["iteration_s"], best(lambda q: q["iteration_s"]), "s"), cell(r["infer_s"], best(lambda q: q["infer_s"]), "s"),
            cell(r["peak_rss_mb"], best(lambda q: q["peak_rss_mb"]), "MB")]
-    row += [cell(r["steps_s"][s], best(lambda q: q["steps_s"][s]), "s") for s in ("d", "g", "smn", "aux")]
+    # Steps against the reference in the order xstereo uses (keep): in recompute mode the translation
+    # forward moves from step 3 to step 4, so step times of the two modes do not compare.
+    row += [cell(r["steps_s"][s], p[0]["steps_s"][s], "s") for s in ("d", "g", "smn", "aux")]
     print(f"| {name} | " + " | ".join(row) + " |")
 '

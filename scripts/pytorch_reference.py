@@ -16,6 +16,9 @@ write for this iteration, so that a ratio against it means something:
 - zero_grad(set_to_none=True) (PyTorch 2's default), inference under torch.inference_mode();
 - `--colour-path` (`model.stn_colour_path`): a 1x1-convolution MLP of the input added to each
   cross-spectral translation's logits (cycles included, reconstructions not);
+- `--supervision both` (`loss.supervision = "both"`, cpu-small's): the SMN's loss on both spectra at
+  once, left [VIS, fake NIR] against right [fake VIS, NIR] as six-channel images, as xstereo does;
+- `--infer-only`: no training iterations, inference alone (a quiet, short check of the inference path);
 - `--precision bf16`: torch.autocast(bfloat16) around the networks, outputs cast to fp32 for the losses
   (what xstereo's `train.precision = "bf16"` does).
 Run it with the PyTorch that libtorch comes from:
@@ -238,6 +241,10 @@ def main():
     ap.add_argument("--upsample", choices=["transpose", "resize"], default="transpose", help="model.stn_upsample")
     ap.add_argument("--grey-nir", action="store_true", help="model.grey_nir: G_B outputs one channel, replicated")
     ap.add_argument("--colour-path", action="store_true", help="model.stn_colour_path: a 1x1 MLP of the input per translation")
+    ap.add_argument("--supervision", choices=["nir", "both"], default="nir",
+                    help="loss.supervision: the SMN's loss on fake NIR left / NIR right, or on both spectra at once "
+                         "(left [VIS, fake NIR] against right [fake VIS, NIR], six channels, as xstereo)")
+    ap.add_argument("--infer-only", action="store_true", help="time inference only (no training iterations)")
     a = ap.parse_args()
     dev = torch.device(a.device)
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
@@ -272,7 +279,7 @@ def main():
     times, steps = [], [[], [], [], []]
     cast = torch.autocast(dev.type, dtype=torch.bfloat16, enabled=a.precision == "bf16")
     disc = list(DA.parameters()) + list(DB.parameters())
-    for it in range(a.warmup + a.iters):
+    for it in range(0 if a.infer_only else a.warmup + a.iters):
         A = torch.rand(a.batch, 3, h, w, device=dev) * 2 - 1
         B = torch.rand(a.batch, 3, h, w, device=dev) * 2 - 1
         sync()
@@ -319,7 +326,10 @@ def main():
         x = torch.cat([inorm(torch.cat([A, fbl.detach()], 1)), inorm(torch.cat([far.detach(), B], 1))], 1)
         with cast:
             disp = S(x)
-        ls = smn_loss(disp, unit(fbl.detach()), unit(B))
+        if a.supervision == "both":
+            ls = smn_loss(disp, unit(torch.cat([A, fbl.detach()], 1)), unit(torch.cat([far.detach(), B], 1)))
+        else:
+            ls = smn_loss(disp, unit(fbl.detach()), unit(B))
         ls.backward()
         opt_s.step()
         sync(); t1 = time.perf_counter(); s3 = t1 - tt; tt = t1
@@ -354,7 +364,7 @@ def main():
             d.cpu()
             if it >= a.warmup:
                 inf.append(time.perf_counter() - t0)
-    med = statistics.median
+    med = lambda v: statistics.median(v) if v else None  # None for the iteration with --infer-only
     print(json.dumps({
         "impl": "pytorch-eager", "torch": torch.__version__,
         "iteration_s": med(times), "steps_s": {"d": med(steps[0]), "g": med(steps[1]), "smn": med(steps[2]), "aux": med(steps[3])},
@@ -362,7 +372,7 @@ def main():
         "peak_gpu_mib": torch.cuda.max_memory_reserved() / 2**20 if dev.type == "cuda" else None,
         "size": f"{w}x{h}", "batch": a.batch, "threads": torch.get_num_threads(), "device": a.device, "iters": a.iters,
         "step4": a.step4, "precision": a.precision, "upsample": a.upsample, "grey_nir": a.grey_nir,
-        "colour_path": a.colour_path,
+        "colour_path": a.colour_path, "supervision": a.supervision,
     }))
 
 

@@ -275,3 +275,37 @@ fn adam_follows_the_formula_with_flat_moments_and_skips_parameters_without_gradi
     assert_eq!(state["t.m.b"].size(), vec![1, 1]);
     assert!((state["t.m.b"].double_value(&[0, 0]) - m).abs() < 1e-6);
 }
+
+/// Every prediction layer pr_k outputs -1000 (zero weights, bias -1000): eta * raw < 0 at every pixel
+/// of every scale, so every disparity sits at the head's lower bound (the collapse the protocol's full
+/// method met at step 2,200, README E30).
+fn kill_the_head(n: &Networks) {
+    tch::no_grad(|| {
+        for (name, mut v) in n.smn_vs.variables() {
+            if name.starts_with("smn.pr") {
+                let _ = v.fill_(if name.ends_with("bias") { -1000.0 } else { 0.0 });
+            }
+        }
+    });
+}
+
+#[test]
+fn a_head_pushed_out_of_range_is_dead_with_the_hard_clamp_and_comes_back_straight_through() {
+    let (a, b) = batch();
+    let mut shares = vec![];
+    for clamp in ["hard", "straight_through"] {
+        let cfg = tiny_with(&[&format!("model.disp_clamp=\"{clamp}\"")]);
+        let mut t = Trainer::new(&cfg, Device::Cpu, 1);
+        kill_the_head(&t.nets);
+        let s = snap(&t.nets);
+        let mut rep = StepReport::default();
+        t.step_smn(&a, &b, &mut rep).unwrap();
+        let share = rep.losses.iter().find(|l| l.0 == "smn_clamped").map(|l| l.1.double_value(&[])).unwrap();
+        let (_, _, smn) = deltas(&t.nets, &s);
+        shares.push((clamp, share, smn));
+    }
+    let (hard, st) = (shares[0], shares[1]);
+    assert!(hard.1 == 1.0 && st.1 == 1.0, "every disparity at the bound, and reported so: {shares:?}");
+    assert_eq!(hard.2, 0.0, "hard clamp: no gradient reaches the SMN, its weights stay: {shares:?}");
+    assert!(st.2 > 0.0, "straight-through: the SMN still learns: {shares:?}");
+}

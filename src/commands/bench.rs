@@ -142,12 +142,14 @@ pub fn bench_train(
     let b = Tensor::rand([1, 3, rh, rw], (Kind::Float, device)) * 2.0 - 1.0;
     let mut inf = vec![];
     crate::device::reset_peak_rss();
-    for i in 0..warm + iters.max(3) {
+    // At least one untimed pass: the first call at a new shape pays oneDNN's kernel generation.
+    let inf_warm = warm.max(1);
+    for i in 0..inf_warm + iters.max(3) {
         let t0 = Instant::now();
         let d = predict(&trainer.nets, cfg, &a, &b);
         let px = tch::no_grad(|| finest_pixels(&d, rh, rw));
         let _ = px.to_device(Device::Cpu);
-        if i >= warm {
+        if i >= inf_warm {
             inf.push(t0.elapsed().as_secs_f64());
         }
     }
