@@ -25,7 +25,7 @@ py="${XSTEREO_PYTHON:-$(dirname "$(dirname "$(dirname "$(dirname "$LIBTORCH")")"
 if [[ $# -ge 3 ]]; then
   runs=("$1 $2 $3 ${4:-5} ${5:-2}")
 else
-  runs=("configs/cpu-small.toml 128x128 4 5 2" "configs/paper.toml 256x192 1 3 1" "configs/paper.toml 512x384 1 2 1")
+  runs=("configs/cpu-small.toml 128x128 4 15 3" "configs/paper.toml 256x192 1 3 1" "configs/paper.toml 512x384 1 2 1")
 fi
 echo "machine: $(lscpu | sed -n 's/^Model name: *//p' | head -1), $(nproc) cores; threads $threads; precision $precision"
 lines=()

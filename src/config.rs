@@ -37,17 +37,6 @@ pub enum SmnInput {
     Ori,
 }
 
-/// The gradient of the SMN's disparity head `clamp(eta * raw, 0, 1)` (`model.disp_clamp`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum DispClamp {
-    /// The clamp's own gradient: none where the raw prediction lies outside [0, 1 / eta] (METHOD.md).
-    Hard,
-    /// The same values, with the gradient of the unclamped `eta * raw` everywhere (a straight-through
-    /// clamp), so that a head pushed out of range everywhere can come back (ours; README E30).
-    StraightThrough,
-}
-
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Supervision {
@@ -153,8 +142,6 @@ pub struct ModelConfig {
     pub cyclegan_res_blocks: usize,
     /// Scaling of the SMN's raw predictions (eta).
     pub eta: f64,
-    /// The disparity head's gradient outside its range: `hard` (the clamp's, none) or `straight_through`.
-    pub disp_clamp: DispClamp,
     pub smn_input: SmnInput,
     /// G_B (and G_AB) output one NIR channel, replicated to 3, as real NIR has R = G = B (the paper's
     /// generators output 3 free channels).
@@ -175,7 +162,6 @@ impl Default for ModelConfig {
             decoder_res_blocks: 4,
             cyclegan_res_blocks: 9,
             eta: 0.008,
-            disp_clamp: DispClamp::Hard,
             smn_input: SmnInput::Concat,
             grey_nir: false,
             stn_upsample: Upsample::Transpose,

@@ -180,14 +180,12 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
                 .map(|(k, v)| format!("{k} {v:.3}"))
                 .collect();
             bar.set_message(format!("{}{}{val_msg}", if warm { "warm-up " } else { "" }, msg.join(" ")));
-            let hard = cfg.model.disp_clamp == crate::config::DispClamp::Hard;
-            let dead = hard && losses.iter().any(|(k, v)| *k == "smn_clamped" && *v > 0.99);
+            let dead = losses.iter().any(|(k, v)| *k == "smn_clamped" && *v > 0.99);
             if dead && !warned_dead {
                 warned_dead = true;
                 tracing::warn!(
                     "step {done}: the SMN's disparities sit at the head's bounds on over 99 % of pixels, where the \
-                     hard clamp passes no gradient: it has stopped learning (the best checkpoint is kept; \
-                     model.disp_clamp = \"straight_through\" lets a head come back)"
+                     clamp passes no gradient: it has stopped learning (the best checkpoint is kept)"
                 );
             }
             let phase = if warm { "warmup" } else { "full" };

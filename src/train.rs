@@ -92,7 +92,7 @@ fn value(t: &Tensor) -> Tensor {
 }
 
 /// The share of the finest left and right disparities at the head's bounds (0 or the full width): where
-/// the hard clamp passes no gradient. Near 1 the SMN has stopped learning (`model.disp_clamp`).
+/// the clamp passes no gradient. Near 1 the SMN has stopped learning (README, "The procedural protocol").
 pub fn clamped_share(disp: &Disparities) -> Tensor {
     let d = disp.scales[0].detach();
     d.le(0.0).logical_or(&d.ge(1.0)).to_kind(Kind::Float).mean(Kind::Float)

@@ -6,8 +6,6 @@ use common::{max_abs_diff, tiny_with};
 use tch::nn::Module;
 use tch::{Device, Kind, Tensor};
 use xstereo::config::Config;
-use xstereo::config::DispClamp;
-use xstereo::models::dispnet::disparity_head;
 use xstereo::models::{count_params, DispNet, Networks};
 
 fn conv(cin: i64, cout: i64, k: i64) -> i64 {
@@ -94,21 +92,6 @@ fn the_colour_path_adds_a_per_pixel_map_to_translations_but_not_to_reconstructio
             assert!(d(&rp.0, &rw.0) < 1e-6 && d(&rp.1, &rw.1) < 1e-6, "reconstructions do not use the path");
         }
     }
-}
-
-#[test]
-fn straight_through_disparity_head_keeps_the_clamped_values_and_passes_gradient_out_of_range() {
-    // eta * raw below 0, inside, and above 1.
-    let x = Tensor::from_slice(&[-0.5f32, -0.01, 0.0, 0.3, 0.999, 1.0, 1.7]).set_requires_grad(true);
-    let hard = disparity_head(&x, DispClamp::Hard);
-    let st = disparity_head(&x, DispClamp::StraightThrough);
-    assert_eq!(Vec::<f32>::try_from(&hard).unwrap(), Vec::<f32>::try_from(&st).unwrap(), "the same values");
-    assert_eq!(Vec::<f32>::try_from(&hard).unwrap(), vec![0.0, 0.0, 0.0, 0.3, 0.999, 1.0, 1.0]);
-    let grad = |y: &Tensor| Tensor::run_backward(&[y.sum(Kind::Float)], &[&x], false, false)[0].shallow_clone();
-    let (gh, gs) = (Vec::<f32>::try_from(grad(&hard)).unwrap(), Vec::<f32>::try_from(grad(&st)).unwrap());
-    // The hard clamp passes nothing outside (0, 1): a head pushed out of range everywhere is dead.
-    assert_eq!((gh[0], gh[1], gh[3], gh[4], gh[6]), (0.0, 0.0, 1.0, 1.0, 0.0));
-    assert!(gs.iter().all(|g| *g == 1.0), "straight-through passes the gradient everywhere: {gs:?}");
 }
 
 #[test]

@@ -290,22 +290,22 @@ fn kill_the_head(n: &Networks) {
 }
 
 #[test]
-fn a_head_pushed_out_of_range_is_dead_with_the_hard_clamp_and_comes_back_straight_through() {
+fn a_head_pushed_out_of_range_is_reported_and_gets_no_gradient() {
+    let cfg = tiny_with(&[]);
     let (a, b) = batch();
-    let mut shares = vec![];
-    for clamp in ["hard", "straight_through"] {
-        let cfg = tiny_with(&[&format!("model.disp_clamp=\"{clamp}\"")]);
-        let mut t = Trainer::new(&cfg, Device::Cpu, 1);
-        kill_the_head(&t.nets);
-        let s = snap(&t.nets);
-        let mut rep = StepReport::default();
-        t.step_smn(&a, &b, &mut rep).unwrap();
-        let share = rep.losses.iter().find(|l| l.0 == "smn_clamped").map(|l| l.1.double_value(&[])).unwrap();
-        let (_, _, smn) = deltas(&t.nets, &s);
-        shares.push((clamp, share, smn));
-    }
-    let (hard, st) = (shares[0], shares[1]);
-    assert!(hard.1 == 1.0 && st.1 == 1.0, "every disparity at the bound, and reported so: {shares:?}");
-    assert_eq!(hard.2, 0.0, "hard clamp: no gradient reaches the SMN, its weights stay: {shares:?}");
-    assert!(st.2 > 0.0, "straight-through: the SMN still learns: {shares:?}");
+    let read =
+        |rep: &StepReport| rep.losses.iter().find(|l| l.0 == "smn_clamped").map(|l| l.1.double_value(&[])).unwrap();
+    let mut rep = StepReport::default();
+    Trainer::new(&cfg, Device::Cpu, 1).step_smn(&a, &b, &mut rep).unwrap();
+    let alive = read(&rep);
+    // A fresh trainer (Adam without moments, so a zero gradient moves nothing), its head killed.
+    let mut t = Trainer::new(&cfg, Device::Cpu, 1);
+    kill_the_head(&t.nets);
+    let s = snap(&t.nets);
+    let mut rep = StepReport::default();
+    t.step_smn(&a, &b, &mut rep).unwrap();
+    let (_, _, smn) = deltas(&t.nets, &s);
+    assert!(alive < 0.5, "a fresh head is mostly in range: clamped share {alive}");
+    assert_eq!(read(&rep), 1.0, "every disparity at the bound, and reported so");
+    assert_eq!(smn, 0.0, "the clamp passes no gradient: the dead SMN's weights stay");
 }

@@ -4,11 +4,8 @@
 //! the input, multi-scale as monodepth) are returned, each with 2 channels (left and right disparity).
 //! Disparity head: a fraction of the input width, clamp(eta * raw, 0, 1), so in pixels it lies in
 //! [0, width] (METHOD.md "(choice)": the fraction, as DMC on the same data with the same eta).
-//! `model.disp_clamp = "straight_through"` (ours) keeps those values and passes the unclamped head's
-//! gradient where the clamp would pass none, so a head pushed out of range everywhere is not dead.
 
 use super::layers::{ch, instance_norm, kaiming_conv, kaiming_upconv, lrelu, prediction_conv, Conv};
-use crate::config::DispClamp;
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
@@ -22,7 +19,6 @@ pub struct DispNet {
     iconv: Vec<Conv>,
     pr: Vec<Conv>,
     eta: f64,
-    clamp: DispClamp,
     /// The kind the layers compute in (`train.precision`); disparities come out in fp32.
     pub compute: Kind,
 }
@@ -45,7 +41,7 @@ impl Disparities {
 
 impl DispNet {
     /// `in_ch`: 12 for the `concat` input, 6 for `ori`.
-    pub fn new(p: nn::Path, in_ch: i64, width: f64, eta: f64, clamp: DispClamp) -> Self {
+    pub fn new(p: nn::Path, in_ch: i64, width: f64, eta: f64) -> Self {
         let c = |n| ch(n, width);
         // (name, out channels, kernel, stride) of the encoder, as the DispNetS table.
         let table: [(&str, i64, i64, i64); 10] = [
@@ -79,7 +75,7 @@ impl DispNet {
             pr.push(prediction_conv(&p / format!("pr{k}"), u));
             prev = u;
         }
-        DispNet { enc, pr6, upconv, iconv, pr, eta, clamp, compute: Kind::Float }
+        DispNet { enc, pr6, upconv, iconv, pr, eta, compute: Kind::Float }
     }
 
     /// The SMN input: instance-normalised left and right images concatenated on channels.
@@ -108,17 +104,7 @@ impl DispNet {
             outs.push(raw.shallow_clone());
         }
         // outs: pr5, pr4, pr3, pr2, pr1; return pr1..pr4 (finest first) through the disparity head.
-        let scales =
-            outs[1..].iter().rev().map(|r| disparity_head(&(r.to_kind(Kind::Float) * self.eta), self.clamp)).collect();
+        let scales = outs[1..].iter().rev().map(|r| (r.to_kind(Kind::Float) * self.eta).clamp(0.0, 1.0)).collect();
         Disparities { scales }
-    }
-}
-
-/// `clamp(x, 0, 1)` for the head's `x = eta * raw`. `StraightThrough`: exactly the clamped values, with
-/// the gradient of `x` itself (the clamped part enters detached, `x - x.detach()` is exactly zero).
-pub fn disparity_head(x: &Tensor, clamp: DispClamp) -> Tensor {
-    match clamp {
-        DispClamp::Hard => x.clamp(0.0, 1.0),
-        DispClamp::StraightThrough => x.clamp(0.0, 1.0).detach() + (x - x.detach()),
     }
 }
