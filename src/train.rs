@@ -91,13 +91,6 @@ fn value(t: &Tensor) -> Tensor {
     t.detach().to_kind(Kind::Float)
 }
 
-/// The share of the finest left and right disparities at the head's bounds (0 or the full width): where
-/// the clamp passes no gradient. Near 1 the SMN has stopped learning (README, "The procedural protocol").
-pub fn clamped_share(disp: &Disparities) -> Tensor {
-    let d = disp.scales[0].detach();
-    d.le(0.0).logical_or(&d.ge(1.0)).to_kind(Kind::Float).mean(Kind::Float)
-}
-
 /// One descent step of `opt` on `loss`; returns the loss as reported (checked for finiteness later,
 /// by `Trainer::flush`, before any checkpoint).
 fn descend(opt: &mut Adam, loss: &Tensor) -> Tensor {
@@ -355,7 +348,7 @@ impl Trainer {
             ("smn_ap", value(&sl.ap)),
             ("smn_ds", value(&sl.ds)),
             ("smn_lr", value(&sl.lr)),
-            ("smn_clamped", clamped_share(&disp)),
+            ("smn_clamped", disp.clamped_share()),
         ]);
         Ok(SmnPass { disp, fake_nir_l, fake_vis_r })
     }

@@ -37,6 +37,13 @@ impl Disparities {
     pub fn right(&self, s: usize) -> Tensor {
         self.scales[s].narrow(1, 1, 1)
     }
+    /// The share of the finest left and right disparities at the head's bounds (0 or the full width),
+    /// where its clamp passes no gradient: near 1 the SMN has stopped learning (README, "The procedural
+    /// protocol").
+    pub fn clamped_share(&self) -> Tensor {
+        let d = self.scales[0].detach();
+        d.le(0.0).logical_or(&d.ge(1.0)).to_kind(Kind::Float).mean(Kind::Float)
+    }
 }
 
 impl DispNet {
