@@ -25,14 +25,7 @@ import sys
 import cv2
 import numpy as np
 
-
-def read_pfm(path):
-    with open(path, "rb") as f:
-        f.readline()
-        w, h = map(int, f.readline().split())
-        scale = float(f.readline())
-        a = np.frombuffer(f.read(), dtype="<f4" if scale < 0 else ">f4").reshape(h, w)
-    return np.flipud(a).astype(np.float64)
+from sgbm import read_pfm  # the PFM reader of the SGBM baseline beside this script
 
 
 def grey(path):
