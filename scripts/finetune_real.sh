@@ -1,0 +1,73 @@
+#!/usr/bin/env bash
+# Models of the procedural protocol on the real benchmark scenes (README "Benchmark"), with and
+# without fine-tuning on the test pairs themselves (`train --init`: the trained weights, fresh
+# optimisers and schedule; no ground truth is read in training, as a user would adapt a model to a
+# new rig's unlabeled pairs). For each of the protocol's Only SMN and full-method rows:
+#   zero-shot   its best checkpoint (chosen on the procedural validation scenes) on the rendered test scenes
+#   fine-tuned  that checkpoint trained further on the four unlabeled test pairs (left VIS, rendered right
+#               NIR; their disp.pfm is not copied), the checkpoint chosen on the three rendered training
+#               scenes of the benchmark that have ground truth (kitti2012_000070, eth3d_playground,
+#               mb2001_tsukuba), never on the test scenes
+# Usage: scripts/finetune_real.sh PROTOCOL_OUT BENCH_OUT [extra settings of the fine-tuning, e.g.
+#        --set train.iterations=200]; PROTOCOL_OUT from scripts/protocol.sh, BENCH_OUT from
+#        scripts/benchmark.sh (its rendered test and training scenes and its table's constants).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+proto="${1:?usage: scripts/finetune_real.sh PROTOCOL_OUT BENCH_OUT [--set ...]}"
+bench="${2:?usage: scripts/finetune_real.sh PROTOCOL_OUT BENCH_OUT [--set ...]}"
+shift 2
+for f in "$proto/ablate/only_smn/best" "$proto/ablate/stnf_smn_aux/best" "$bench/test" "$bench/train" \
+         "$bench/ablate/ablation.csv"; do
+  [[ -e "$f" ]] || { echo "finetune_real: $f is absent (run scripts/protocol.sh and scripts/benchmark.sh first)" >&2; exit 1; }
+done
+eval "$(scripts/libtorch.sh --env)"
+cargo build --release --quiet
+bin=target/release/xstereo
+out="$bench/finetune"
+mkdir -p "$out"
+# The unlabeled test pairs: images only.
+rm -rf "$out/pairs" "$out/val"
+for s in "$bench"/test/*/; do
+  n=$(basename "$s"); mkdir -p "$out/pairs/$n"; cp "$s/left.png" "$s/right.png" "$out/pairs/$n/"
+done
+mkdir -p "$out/val"
+for s in kitti2012_000070 eth3d_playground mb2001_tsukuba; do cp -r "$bench/train/$s" "$out/val/"; done
+for row in only_smn stnf_smn_aux; do
+  ckpt="$proto/ablate/$row/best"
+  "$bin" eval --checkpoint "$ckpt" --data "$bench/test" --json "$out/${row}_zero_shot.json" >/dev/null
+  run="$out/$row"
+  if [[ -f "$run/config.toml" ]]; then "$bin" train --resume "$run" --quiet; else
+    "$bin" train --init "$ckpt" --config "$ckpt/config.toml" --set data.format=folder --set "data.root=$out/pairs" \
+      --set data.val=folder --set "data.val_root=$out/val" --set train.iterations=300 \
+      --set train.warmup_iterations=0 --set train.val_every=50 --set train.checkpoint_every=50 "$@" \
+      --out "$run" --quiet
+  fi
+  "$bin" eval --checkpoint "$run/best" --data "$bench/test" --json "$out/${row}_fine_tuned.json" >/dev/null
+done
+python3 - "$bench" "$out" <<'PY'
+import csv, json, sys
+bench, out = sys.argv[1], sys.argv[2]
+scenes = ["mb2001_venus", "mb2003_teddy", "mb2003_cones", "eth3d_terrace"]
+rows = list(csv.DictReader(open(f"{bench}/ablate/ablation.csv")))
+oracle = next(float(r["mean EPE"]) for r in rows if r["row"] == "const_oracle")
+lines = ["| Method | " + " | ".join(f"{s} RMSE / bad-2" for s in scenes) + " | mean RMSE | mean EPE | mean bad-2 | matching |",
+         "|---|" + "---|" * (len(scenes) + 4)]
+for r in rows:
+    if r["row"] == "const_oracle":
+        cells = [f"{float(r[s + ' RMSE']):.2f} / {float(r[s + ' bad-2']):.1f}" for s in scenes]
+        lines.append(f"| {r['method']} | " + " | ".join(cells) +
+                     f" | {float(r['mean RMSE']):.2f} | {float(r['mean EPE']):.2f} | {float(r['mean bad-2']):.1f} | - |")
+names = {"only_smn": "Only SMN", "stnf_smn_aux": "STN(F) + SMN(aux) (full)"}
+for row in ["only_smn", "stnf_smn_aux"]:
+    for kind, label in [("zero_shot", "procedural protocol, zero-shot"), ("fine_tuned", "+ fine-tuned on the unlabeled test pairs")]:
+        j = json.load(open(f"{out}/{row}_{kind}.json"))
+        per = dict((n, m) for n, m in j["scenes"])
+        cells = [f"{per[s]['rmse']:.2f} / {per[s]['bad2']:.1f}" for s in scenes]
+        m = j["mean"]
+        ok = "yes" if m["epe"] < oracle else "no"
+        lines.append(f"| {names[row]}, {label} | " + " | ".join(cells) +
+                     f" | {m['rmse']:.2f} | {m['epe']:.2f} | {m['bad2']:.1f} | {ok} |")
+open(f"{out}/finetune.md", "w").write("\n".join(lines) + "\n")
+print("\n".join(lines))
+PY
+echo "table: $out/finetune.md"
