@@ -5,8 +5,8 @@
 # new rig's unlabeled pairs). For each of the protocol's Only SMN and full-method rows:
 #   zero-shot   its best checkpoint (chosen on the procedural validation scenes) on the rendered test scenes
 #   fine-tuned  that checkpoint trained further on the four unlabeled test pairs (left VIS, rendered right
-#               NIR; their disp.pfm is not copied), the checkpoint chosen on the three rendered training
-#               scenes of the benchmark that have ground truth (kitti2012_000070, eth3d_playground,
+#               NIR; their disp.pfm is not copied), the checkpoint chosen on the benchmark's real training
+#               scenes (its rendered ones, with ground truth: kitti2012_000070, eth3d_playground,
 #               mb2001_tsukuba), never on the test scenes
 # Usage: scripts/finetune_real.sh PROTOCOL_OUT BENCH_OUT [extra settings of the fine-tuning, e.g.
 #        --set train.iterations=200]; PROTOCOL_OUT from scripts/protocol.sh, BENCH_OUT from
@@ -17,7 +17,7 @@ proto="${1:?usage: scripts/finetune_real.sh PROTOCOL_OUT BENCH_OUT [--set ...]}"
 bench="${2:?usage: scripts/finetune_real.sh PROTOCOL_OUT BENCH_OUT [--set ...]}"
 shift 2
 for f in "$proto/ablate/only_smn/best" "$proto/ablate/stnf_smn_aux/best" "$bench/test" "$bench/train" \
-         "$bench/ablate/ablation.csv"; do
+         "$bench/rendered" "$bench/ablate/ablation.csv"; do
   [[ -e "$f" ]] || { echo "finetune_real: $f is absent (run scripts/protocol.sh and scripts/benchmark.sh first)" >&2; exit 1; }
 done
 eval "$(scripts/libtorch.sh --env)"
@@ -30,8 +30,11 @@ rm -rf "$out/pairs" "$out/val"
 for s in "$bench"/test/*/; do
   n=$(basename "$s"); mkdir -p "$out/pairs/$n"; cp "$s/left.png" "$s/right.png" "$out/pairs/$n/"
 done
+# Validation: the training scenes benchmark.sh took from its renderings (not the procedural ones).
 mkdir -p "$out/val"
-for s in kitti2012_000070 eth3d_playground mb2001_tsukuba; do cp -r "$bench/train/$s" "$out/val/"; done
+for s in "$bench"/train/*/; do
+  n=$(basename "$s"); if [[ -d "$bench/rendered/$n" ]]; then cp -r "$s" "$out/val/"; fi
+done
 for row in only_smn stnf_smn_aux; do
   ckpt="$proto/ablate/$row/best"
   "$bin" eval --checkpoint "$ckpt" --data "$bench/test" --json "$out/${row}_zero_shot.json" >/dev/null
@@ -47,16 +50,15 @@ done
 python3 - "$bench" "$out" <<'PY'
 import csv, json, sys
 bench, out = sys.argv[1], sys.argv[2]
+# The test scenes, in the order of benchmark.sh's table.
 scenes = ["mb2001_venus", "mb2003_teddy", "mb2003_cones", "eth3d_terrace"]
-rows = list(csv.DictReader(open(f"{bench}/ablate/ablation.csv")))
-oracle = next(float(r["mean EPE"]) for r in rows if r["row"] == "const_oracle")
+r = next(r for r in csv.DictReader(open(f"{bench}/ablate/ablation.csv")) if r["row"] == "const_oracle")
+oracle = float(r["mean EPE"])
 lines = ["| Method | " + " | ".join(f"{s} RMSE / bad-2" for s in scenes) + " | mean RMSE | mean EPE | mean bad-2 | matching |",
          "|---|" + "---|" * (len(scenes) + 4)]
-for r in rows:
-    if r["row"] == "const_oracle":
-        cells = [f"{float(r[s + ' RMSE']):.2f} / {float(r[s + ' bad-2']):.1f}" for s in scenes]
-        lines.append(f"| {r['method']} | " + " | ".join(cells) +
-                     f" | {float(r['mean RMSE']):.2f} | {float(r['mean EPE']):.2f} | {float(r['mean bad-2']):.1f} | - |")
+cells = [f"{float(r[s + ' RMSE']):.2f} / {float(r[s + ' bad-2']):.1f}" for s in scenes]
+lines.append(f"| {r['method']} | " + " | ".join(cells) +
+             f" | {float(r['mean RMSE']):.2f} | {oracle:.2f} | {float(r['mean bad-2']):.1f} | - |")
 names = {"only_smn": "Only SMN", "stnf_smn_aux": "STN(F) + SMN(aux) (full)"}
 for row in ["only_smn", "stnf_smn_aux"]:
     for kind, label in [("zero_shot", "procedural protocol, zero-shot"), ("fine_tuned", "+ fine-tuned on the unlabeled test pairs")]:
