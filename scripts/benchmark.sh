@@ -36,10 +36,11 @@ for ((i = 0; i < ${#args[@]}; i++)); do [[ "${args[i]}" == --set ]] && sets+=(--
 rm -rf "$out/train_rgb"; mkdir -p "$out/train_rgb"
 for s in kitti2012_000070 eth3d_playground mb2001_tsukuba; do cp -r "$shared/stereo_gt/$s" "$out/train_rgb/"; done
 "$bin" simulate procedural --count 64 --size 256x192 --seed 77 --right vis --out "$out/train_rgb" >/dev/null
+# The control keeps the plain photometric loss (no loss.nir_fit: its right view is not NIR).
 ctrl="$out/same_spectrum"
 if [[ -f "$ctrl/config.toml" ]]; then "$bin" train --resume "$ctrl" --quiet; else
   "$bin" train --config configs/cpu-small.toml --overlay configs/ablations/only_smn.toml --set data.format=folder \
-    --set "data.root=$out/train_rgb" "${sets[@]}" --out "$ctrl" --quiet
+    --set "data.root=$out/train_rgb" "${sets[@]}" --set loss.nir_fit=false --out "$ctrl" --quiet
 fi
 "$bin" eval --checkpoint "$ctrl/best" --data "$out/test_rgb" --json "$out/same_spectrum.json" >/dev/null
 # SGBM in a small virtual environment of its own (cached beside libtorch).

@@ -202,6 +202,12 @@ pub struct LossConfig {
     /// The auxiliary loss on images area-averaged over `aux_lowpass` x `aux_lowpass` blocks (1: at
     /// full resolution, the paper): a disparity a few pixels off still aligns the low frequencies.
     pub aux_lowpass: i64,
+    /// The SMN's NIR appearance term compares the right NIR with a colour map of the left view fitted
+    /// per image through the SMN's current disparity (`colour_fit`), not with the fake NIR alone.
+    pub nir_fit: bool,
+    /// With `nir_fit`: fit in overlapping tiles of about this many pixels a side, blended (0: one map
+    /// for the whole image).
+    pub nir_fit_tile: i64,
 }
 
 impl Default for LossConfig {
@@ -225,6 +231,8 @@ impl Default for LossConfig {
             full_res: false,
             aux_disparity: AuxDisparity::Smn,
             aux_lowpass: 1,
+            nir_fit: false,
+            nir_fit_tile: 0,
         }
     }
 }
@@ -422,6 +430,12 @@ impl Config {
         }
         if self.loss.aux_lowpass < 1 {
             bail!("config: loss.aux_lowpass = {}: must be at least 1 (1: full resolution)", self.loss.aux_lowpass);
+        }
+        if self.loss.nir_fit && self.loss.supervision == Supervision::Vis {
+            bail!("config: loss.nir_fit needs a NIR appearance term (loss.supervision is \"vis\")");
+        }
+        if self.loss.nir_fit_tile < 0 || (self.loss.nir_fit_tile > 0 && self.loss.nir_fit_tile < 8) {
+            bail!("config: loss.nir_fit_tile = {}: 0 (one fit per image) or at least 8 pixels", self.loss.nir_fit_tile);
         }
         if self.train.iterations == 0 && self.train.epochs + self.train.warmup_epochs == 0 {
             bail!("config: no budget: set train.iterations or train.epochs");

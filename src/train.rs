@@ -128,6 +128,15 @@ fn random_flip(x: &Tensor, p: f64, rng: &mut Rng) -> Tensor {
 }
 
 /// [-1, 1] -> [0, 1].
+/// `loss.nir_fit`: the left view's NIR fitted per image through the SMN's finest left disparity
+/// (`colour_fit`), as many channels as `b`; images in [0, 1].
+fn nir_fit(a: &Tensor, b: &Tensor, fb: Option<&Tensor>, disp: &Disparities, tile: i64) -> Tensor {
+    let (h, w) = (a.size()[2], a.size()[3]);
+    let d = disp.left(0).detach().upsample_bilinear2d([h, w], false, None, None) * w as f64;
+    let fit = crate::colour_fit::nir_through_disparity(a, b, fb, &d, tile);
+    fit.expand([-1, b.size()[1], -1, -1], false).contiguous()
+}
+
 pub fn to_unit(x: &Tensor) -> Tensor {
     (x + 1.0) * 0.5
 }
@@ -340,7 +349,7 @@ impl Trainer {
         };
         let x = self.smn_input(a, b, fake_nir_l.as_ref(), fake_vis_r.as_ref());
         let disp = self.nets.smn.forward(&x);
-        let (sup_l, sup_r) = self.supervision(a, b, fake_nir_l.as_ref(), fake_vis_r.as_ref())?;
+        let (sup_l, sup_r) = self.supervision(a, b, fake_nir_l.as_ref(), fake_vis_r.as_ref(), &disp)?;
         let sl = losses::smn_loss(&disp, &sup_l, &sup_r, &SmnWeights::from(&self.cfg.loss));
         let v = descend(&mut self.opt_s, &sl.total);
         rep.losses.extend([
@@ -379,25 +388,36 @@ impl Trainer {
         Ok(())
     }
 
-    /// The images the SMN's appearance term compares, in [0, 1] (config `loss.supervision`).
+    /// The images the SMN's appearance term compares, in [0, 1] (config `loss.supervision`). With
+    /// `loss.nir_fit` the left image of the NIR pair (the fake NIR, or the VIS itself for `cross`) is
+    /// the per-image colour map fitted through `disp` (`colour_fit`).
     fn supervision(
         &self,
         a: &Tensor,
         b: &Tensor,
         fb: Option<&Tensor>,
         fa: Option<&Tensor>,
+        disp: &Disparities,
     ) -> Result<(Tensor, Tensor)> {
         let sup = self.cfg.loss.supervision;
-        let (l, r) = match (sup, fb.zip(fa)) {
-            (Supervision::Cross, _) => (a.shallow_clone(), b.shallow_clone()),
-            (Supervision::Nir, Some((fb, _))) => (fb.detach(), b.shallow_clone()),
-            (Supervision::Vis, Some((_, fa))) => (a.shallow_clone(), fa.detach()),
+        let (a, b) = (to_unit(a), to_unit(b));
+        let (fb, fa) = (fb.map(|t| to_unit(&t.detach())), fa.map(|t| to_unit(&t.detach())));
+        let nir_l = |fb: Option<&Tensor>, default: &Tensor| {
+            if self.cfg.loss.nir_fit {
+                nir_fit(&a, &b, fb, disp, self.cfg.loss.nir_fit_tile)
+            } else {
+                default.shallow_clone()
+            }
+        };
+        Ok(match (sup, fb.as_ref().zip(fa.as_ref())) {
+            (Supervision::Cross, _) => (nir_l(None, &a), b),
+            (Supervision::Nir, Some((fb, _))) => (nir_l(Some(fb), fb), b),
+            (Supervision::Vis, Some((_, fa))) => (a, fa.shallow_clone()),
             (Supervision::Both, Some((fb, fa))) => {
-                (Tensor::cat(&[a, &fb.detach()], 1), Tensor::cat(&[&fa.detach(), b], 1))
+                (Tensor::cat(&[&a, &nir_l(Some(fb), fb)], 1), Tensor::cat(&[fa, &b], 1))
             }
             (s, None) => bail!("loss.supervision = {s:?} needs the STN's translations (model.translator is none)"),
-        };
-        Ok((to_unit(&l), to_unit(&r)))
+        })
     }
 
     /// Forward pass for inference: the SMN's disparities for a batch, no graph.

@@ -15,7 +15,8 @@
 //!   view, prefers the true disparity to the oracle constant: `sup_nir_ratio` = appearance at the true
 //!   disparity / appearance at each scene's mean disparity (procedural validation; under 1: the loss
 //!   points to the truth; at 1: matching cannot be learned from it). Beside it, once, the same ratio
-//!   for the true NIR of the left view (a perfect translator) and for the grey image.
+//!   for the true NIR of the left view (a perfect translator) and for the grey image; and with
+//!   `loss.nir_fit`, for the colour map fitted through the networks' own disparity (`*_fit`).
 //!
 //! Every value is a flat `(name, number)` so that it goes into `metrics.jsonl` and the curves as is.
 
@@ -163,6 +164,23 @@ pub fn supervision_ratio(left: &Image, right: &Image, gt: &crate::io::Pfm, wt: &
     ap(&d) / ap(&d.full_like(mean)).max(1e-12)
 }
 
+/// The left view's NIR as `loss.nir_fit` gives it to the SMN, for a validation scene: its colour map
+/// (and the fake NIR's, where there is a translator) fitted to the right NIR through the networks' own
+/// predicted disparity.
+fn fitted_nir(nets: &Networks, cfg: &Config, device: Device, s: &ProceduralScene) -> Result<Image> {
+    let d = infer::disparity(nets, cfg, device, &s.vis, &s.right_nir)?;
+    let fake = infer::fake_nir(nets, cfg, device, &s.vis)?.map(|f| f.to_tensor());
+    let d = tch::Tensor::from_slice(&d.data).view([1, 1, d.h as i64, d.w as i64]);
+    let fit = crate::colour_fit::nir_through_disparity(
+        &s.vis.to_rgb().to_tensor(),
+        &s.right_nir.to_tensor(),
+        fake.as_ref(),
+        &d,
+        cfg.loss.nir_fit_tile,
+    );
+    Image::from_tensor(&fit)
+}
+
 impl Validator {
     /// The validator the config asks for (None when `data.val` is none and no translation root is set).
     pub fn open(cfg: &Config) -> Result<Option<Validator>> {
@@ -298,6 +316,17 @@ impl Validator {
                     ("sup_nir_ratio".into(), ratio),
                 ]);
             }
+        }
+        if cfg.loss.nir_fit && !self.procedural.is_empty() {
+            // What `loss.nir_fit` gives the SMN's NIR term: each scene's colour map fitted through the
+            // networks' own disparity, scored like the fake NIR.
+            let fits = self.procedural.iter().map(|s| fitted_nir(nets, cfg, device, s)).collect::<Result<Vec<_>>>()?;
+            let (l1, ssim) = mean_scores(fits.iter().zip(self.procedural.iter().map(|s| &s.nir)));
+            out.extend([
+                ("trans_proc_ssim_fit".into(), ssim),
+                ("trans_proc_l1_fit".into(), l1),
+                ("sup_nir_ratio_fit".into(), self.mean_supervision_ratio(cfg, &fits)),
+            ]);
         }
         Ok(out)
     }

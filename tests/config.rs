@@ -89,6 +89,10 @@ fn bad_values_are_rejected_with_the_key() {
         let e = format!("{:#}", Config::load(None, NONE, &[set.to_string()]).unwrap_err());
         assert!(e.contains(needle), "--set {set}: {e}");
     }
+    // The per-image NIR colour fit needs a NIR appearance term.
+    let sets = ["loss.nir_fit=true".to_string(), "loss.supervision=\"vis\"".to_string()];
+    let e = format!("{:#}", Config::load(None, NONE, &sets).unwrap_err());
+    assert!(e.contains("loss.nir_fit"), "{e}");
     // A translator-free config must not ask for translated inputs.
     let e = format!("{:#}", Config::load(None, NONE, &["model.translator=\"none\"".to_string()]).unwrap_err());
     assert!(e.contains("model.smn_input"), "{e}");

@@ -119,18 +119,22 @@ fn warmup_leaves_the_smn_untouched_and_a_full_step_trains_it() {
 fn every_ablation_row_trains() {
     let dir = common::repo().join("configs/ablations");
     let (a, b) = batch();
-    for row in ["only_smn", "stn_smn", "stnf_smn", "stnf_smn_aux_ori", "stnf_smn_aux"] {
+    let rows = ["only_smn", "stn_smn", "stnf_smn", "stnf_smn_aux_ori", "stnf_smn_aux"];
+    // Every row as the paper has it, and with the SMN's NIR term against the per-image colour fit.
+    for (row, fit) in rows.iter().flat_map(|r| [(*r, false), (*r, true)]) {
         let cfg = xstereo::config::Config::load(
             Some(&common::repo().join("configs/tiny.toml")),
             &[dir.join(format!("{row}.toml"))],
-            &[],
+            &[format!("loss.nir_fit={fit}")],
         )
         .unwrap();
         let mut t = Trainer::new(&cfg, Device::Cpu, 3);
         let s = snap(&t.nets);
         let rep = t.train_step(&a, &b, false).unwrap();
         let (stn, disc, smn) = deltas(&t.nets, &s);
-        assert!(smn > 0.0, "{row}: SMN trains");
+        assert!(smn > 0.0, "{row} (nir_fit {fit}): SMN trains");
+        let v = rep.losses.iter().find(|l| l.0 == "smn").expect("smn reported").1.double_value(&[]);
+        assert!(v.is_finite(), "{row} (nir_fit {fit}): SMN loss {v}");
         let has_aux = rep.losses.iter().any(|l| l.0 == "aux");
         assert_eq!(has_aux, cfg.loss.aux, "{row}: the aux step runs iff configured");
         if row == "only_smn" {

@@ -281,3 +281,106 @@ fn convention_on_real_ground_truth_warping_right_by_disp_rebuilds_left() {
     }
     assert!(n > 0);
 }
+
+#[test]
+fn cubic_terms_are_the_twenty_monomials() {
+    let rgb = Tensor::from_slice(&[0.5f32, 2.0, 3.0]).view([1, 3, 1, 1]);
+    let t = vals(&xstereo::colour_fit::cubic_terms(&rgb));
+    assert_eq!(t.len(), 20);
+    // Every monomial r^a g^b b^c with a + b + c <= 3 exactly once.
+    let mut want = vec![];
+    for a in 0..4 {
+        for b in 0..4 - a {
+            for c in 0..4 - a - b {
+                want.push(0.5f32.powi(a) * 2f32.powi(b) * 3f32.powi(c));
+            }
+        }
+    }
+    let (mut got, mut want) = (t.clone(), want);
+    got.sort_by(|x, y| x.partial_cmp(y).unwrap());
+    want.sort_by(|x, y| x.partial_cmp(y).unwrap());
+    for (g, w) in got.iter().zip(&want) {
+        assert!((g - w).abs() < 1e-5 * w.max(1.0), "{got:?} against {want:?}");
+    }
+}
+
+#[test]
+fn colour_fit_recovers_each_images_own_cubic_map_and_ignores_masked_pixels() {
+    use xstereo::colour_fit::{cubic_terms, fit_map};
+    tch::manual_seed(3);
+    let rgb = Tensor::rand([2, 3, 12, 16], CPU);
+    let (r, g, b) = (rgb.narrow(1, 0, 1), rgb.narrow(1, 1, 1), rgb.narrow(1, 2, 1));
+    // Two images, two different maps (a scene-dependent recolouring), both inside [0, 1].
+    let map0 = (&r * 0.3 + &g * &g * 0.4 + &b * &r * &g * 0.2).narrow(0, 0, 1);
+    let map1 = (Tensor::ones_like(&r) * 0.8 - &b * 0.5 + &r * &r * &r * 0.1).narrow(0, 1, 1);
+    let truth = Tensor::cat(&[map0, map1], 0);
+    // Half the pixels masked out and their target replaced by garbage: the fit must not see them.
+    let mask = Tensor::ones([2, 1, 12, 16], CPU);
+    let _ = mask.narrow(3, 0, 8).fill_(0.0);
+    let target = &truth * &mask + (1.0 - &mask) * 7.0;
+    let fit = fit_map(&cubic_terms(&rgb), &target, &mask, 1e-9);
+    let err = (&fit - &truth).abs().max().double_value(&[]);
+    assert!(err < 1e-3, "fitted maps differ from the true ones by up to {err}");
+    // One map for both images cannot do that.
+    let shared = fit_map(
+        &cubic_terms(&rgb.view([1, 3, 24, 16])),
+        &truth.view([1, 1, 24, 16]),
+        &Tensor::ones([1, 1, 24, 16], CPU),
+        1e-9,
+    );
+    assert!((&shared.view([2, 1, 12, 16]) - &truth).abs().max().double_value(&[]) > 1e-2);
+}
+
+#[test]
+fn the_nir_fit_through_the_true_disparity_recovers_the_left_views_nir_and_a_wrong_one_does_not() {
+    use xstereo::colour_fit::nir_through_disparity;
+    tch::manual_seed(5);
+    // A textured VIS scene wider than the views; the right view starts d pixels further into it, so
+    // left pixel x matches right pixel x - d.
+    let (h, w, d) = (24i64, 40i64, 3i64);
+    let scene =
+        Tensor::rand([1, 3, h / 4, (w + d) / 4 + 1], CPU).upsample_bilinear2d([h, w + d + 4], false, None, None);
+    let left = scene.narrow(3, 0, w);
+    let right = scene.narrow(3, d, w);
+    // This rig's NIR: a cubic of the colour, one for both views.
+    let nir = |v: &Tensor| {
+        let (r, g, b) = (v.narrow(1, 0, 1), v.narrow(1, 1, 1), v.narrow(1, 2, 1));
+        (&r * 0.2 + &g * &g * 0.5 + &b * &b * &b * 0.3 + 0.1).clamp(0.0, 1.0)
+    };
+    let right_nir = nir(&right).expand([1, 3, h, w], false);
+    let err = |disp: f64| {
+        let fit = nir_through_disparity(&left, &right_nir, None, &Tensor::full([1, 1, h, w], disp, CPU), 0);
+        (fit - nir(&left)).narrow(3, 8, w - 8).abs().mean(Kind::Float).double_value(&[])
+    };
+    let (right_d, wrong_d) = (err(d as f64), err(-(d as f64)));
+    assert!(right_d < 1e-3, "through the true disparity the fit is off by {right_d}");
+    assert!(wrong_d > 10.0 * right_d.max(1e-5), "through the wrong sign: {wrong_d} against {right_d}");
+}
+
+#[test]
+fn tiled_colour_fit_follows_two_objects_with_their_own_maps_where_one_map_cannot() {
+    use xstereo::colour_fit::{cubic_terms, fit_map, fit_map_tiled};
+    tch::manual_seed(7);
+    let (h, w) = (64i64, 64i64);
+    let rgb = Tensor::rand([1, 3, h, w], CPU);
+    let (r, g) = (rgb.narrow(1, 0, 1), rgb.narrow(1, 1, 1));
+    // Left half one material (NIR follows red), right half another (NIR bright, against green).
+    let left_half = Tensor::arange(w, CPU).lt(w / 2).view([1, 1, 1, w]).to_kind(Kind::Float);
+    let truth = &left_half * (&r * 0.8) + (1.0 - &left_half) * (Tensor::ones_like(&g) * 0.9 - &g * 0.6);
+    let mask = Tensor::ones([1, 1, h, w], CPU);
+    let feats = cubic_terms(&rgb);
+    // Away from the boundary between the two objects (16 columns either side).
+    let err = |fit: &Tensor| {
+        let e = (fit - &truth).abs();
+        ((e.narrow(3, 0, w / 2 - 16).mean(Kind::Float) + e.narrow(3, w / 2 + 16, w / 2 - 16).mean(Kind::Float)) / 2.0)
+            .double_value(&[])
+    };
+    let whole = err(&fit_map(&feats, &truth, &mask, 1e-9));
+    let tiled = err(&fit_map_tiled(&feats, &truth, &mask, 16));
+    assert!(whole > 0.1, "one map should not fit two materials: {whole}");
+    assert!(tiled < 0.01, "tiles should follow each material: {tiled} (one map: {whole})");
+    // An image of one material: tiles and the whole-image fit agree.
+    let one = &r * 0.8;
+    let e = (fit_map_tiled(&feats, &one, &mask, 16) - &one).abs().max().double_value(&[]);
+    assert!(e < 1e-3, "tiled fit of one exact map is off by {e}");
+}
