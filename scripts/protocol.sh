@@ -27,8 +27,9 @@ ctrl="$out/same_spectrum"
 if [[ -f "$ctrl/config.toml" ]]; then
   "$bin" train --resume "$ctrl" --quiet
 else
+  # The control keeps the plain photometric loss (no loss.nir_fit: its right view is not NIR).
   "$bin" train "${common[@]}" --overlay configs/ablations/only_smn.toml --set data.procedural_right=vis "$@" \
-    --out "$ctrl" --quiet
+    --set loss.nir_fit=false --out "$ctrl" --quiet
 fi
 "$bin" eval --checkpoint "$ctrl/best" --data "$out/test_vis" --json "$out/same_spectrum.json" >/dev/null
 venv="${XSTEREO_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/xstereo}/sgbm-venv"
