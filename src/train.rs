@@ -127,7 +127,6 @@ fn random_flip(x: &Tensor, p: f64, rng: &mut Rng) -> Tensor {
     x.flip([3]).where_self(&mask, x)
 }
 
-/// [-1, 1] -> [0, 1].
 /// `loss.nir_fit`: the left view's NIR fitted per image through the SMN's finest left disparity
 /// (`colour_fit`), as many channels as `b`; images in [0, 1].
 fn nir_fit(a: &Tensor, b: &Tensor, fb: Option<&Tensor>, disp: &Disparities, tile: i64) -> Tensor {
@@ -137,6 +136,7 @@ fn nir_fit(a: &Tensor, b: &Tensor, fb: Option<&Tensor>, disp: &Disparities, tile
     fit.expand([-1, b.size()[1], -1, -1], false).contiguous()
 }
 
+/// [-1, 1] -> [0, 1].
 pub fn to_unit(x: &Tensor) -> Tensor {
     (x + 1.0) * 0.5
 }
