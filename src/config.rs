@@ -208,6 +208,9 @@ pub struct LossConfig {
     /// With `nir_fit`: fit in overlapping tiles of about this many pixels a side, blended (0: one map
     /// for the whole image).
     pub nir_fit_tile: i64,
+    /// With `nir_fit` and a translator: the fake NIR's cubic among the fit's features (false: the
+    /// left VIS's cubic alone).
+    pub nir_fit_fake: bool,
 }
 
 impl Default for LossConfig {
@@ -233,6 +236,7 @@ impl Default for LossConfig {
             aux_lowpass: 1,
             nir_fit: false,
             nir_fit_tile: 0,
+            nir_fit_fake: true,
         }
     }
 }

@@ -404,7 +404,7 @@ impl Trainer {
         let (fb, fa) = (fb.map(|t| to_unit(&t.detach())), fa.map(|t| to_unit(&t.detach())));
         let nir_l = |fb: Option<&Tensor>, default: &Tensor| {
             if self.cfg.loss.nir_fit {
-                nir_fit(&a, &b, fb, disp, self.cfg.loss.nir_fit_tile)
+                nir_fit(&a, &b, fb.filter(|_| self.cfg.loss.nir_fit_fake), disp, self.cfg.loss.nir_fit_tile)
             } else {
                 default.shallow_clone()
             }

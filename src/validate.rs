@@ -169,7 +169,7 @@ pub fn supervision_ratio(left: &Image, right: &Image, gt: &crate::io::Pfm, wt: &
 /// predicted disparity.
 fn fitted_nir(nets: &Networks, cfg: &Config, device: Device, s: &ProceduralScene) -> Result<Image> {
     let d = infer::disparity(nets, cfg, device, &s.vis, &s.right_nir)?;
-    let fake = infer::fake_nir(nets, cfg, device, &s.vis)?.map(|f| f.to_tensor());
+    let fake = infer::fake_nir(nets, cfg, device, &s.vis)?.map(|f| f.to_tensor()).filter(|_| cfg.loss.nir_fit_fake);
     let d = tch::Tensor::from_slice(&d.data).view([1, 1, d.h as i64, d.w as i64]);
     let fit = crate::colour_fit::nir_through_disparity(
         &s.vis.to_rgb().to_tensor(),
