@@ -43,7 +43,9 @@ pub fn fit_map(features: &Tensor, target: &Tensor, mask: &Tensor, ridge: f64) ->
         let eye = Tensor::eye(k, (Kind::Double, features.device())).unsqueeze(0);
         let a = xm.matmul(&x.transpose(1, 2)) / &count + eye * ridge; // [N,K,K]
         let b = xm.matmul(&y) / &count; // [N,K,1]
-        let coef = Tensor::linalg_solve(&a, &b, true); // [N,K,1]
+                                        // The ridge makes `a` positive definite, so the solve cannot fail; without the error check it
+                                        // reads nothing back to the host (the trainer's steps never do, see `train`).
+        let (coef, _) = Tensor::linalg_solve_ex(&a, &b, true, false); // [N,K,1]
         let out = coef.transpose(1, 2).matmul(&x); // [N,1,HW]
         out.view([n, 1, h, w]).clamp(0.0, 1.0).to_kind(features.kind())
     })

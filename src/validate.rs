@@ -165,11 +165,17 @@ pub fn supervision_ratio(left: &Image, right: &Image, gt: &crate::io::Pfm, wt: &
 }
 
 /// The left view's NIR as `loss.nir_fit` gives it to the SMN, for a validation scene: its colour map
-/// (and the fake NIR's, where there is a translator) fitted to the right NIR through the networks' own
-/// predicted disparity.
-fn fitted_nir(nets: &Networks, cfg: &Config, device: Device, s: &ProceduralScene) -> Result<Image> {
+/// (and that of `fake`, the scene's fake NIR, where the fit takes it) fitted to the right NIR through
+/// the networks' own predicted disparity.
+fn fitted_nir(
+    nets: &Networks,
+    cfg: &Config,
+    device: Device,
+    s: &ProceduralScene,
+    fake: Option<&Image>,
+) -> Result<Image> {
     let d = infer::disparity(nets, cfg, device, &s.vis, &s.right_nir)?;
-    let fake = infer::fake_nir(nets, cfg, device, &s.vis)?.map(|f| f.to_tensor()).filter(|_| cfg.loss.nir_fit_fake);
+    let fake = fake.map(|f| f.to_tensor());
     let d = tch::Tensor::from_slice(&d.data).view([1, 1, d.h as i64, d.w as i64]);
     let fit = crate::colour_fit::nir_through_disparity(
         &s.vis.to_rgb().to_tensor(),
@@ -297,6 +303,8 @@ impl Validator {
             }
             None => {}
         }
+        // The fake NIR of each procedural scene, once, for the translation scores and the fit's.
+        let mut proc_fakes: Option<Vec<Image>> = None;
         if nets.gan.is_some() {
             let fake = |v: &Image| -> Result<Image> {
                 Ok(infer::fake_nir(nets, cfg, device, v)?.expect("the networks have a translator"))
@@ -315,12 +323,16 @@ impl Validator {
                     ("trans_proc_ssim".into(), ssim),
                     ("sup_nir_ratio".into(), ratio),
                 ]);
+                proc_fakes = Some(fakes);
             }
         }
         if cfg.loss.nir_fit && !self.procedural.is_empty() {
             // What `loss.nir_fit` gives the SMN's NIR term: each scene's colour map fitted through the
             // networks' own disparity, scored like the fake NIR.
-            let fits = self.procedural.iter().map(|s| fitted_nir(nets, cfg, device, s)).collect::<Result<Vec<_>>>()?;
+            let fakes = proc_fakes.as_ref().filter(|_| cfg.loss.nir_fit_fake);
+            let fits = (0..self.procedural.len())
+                .map(|i| fitted_nir(nets, cfg, device, &self.procedural[i], fakes.map(|f| &f[i])))
+                .collect::<Result<Vec<_>>>()?;
             let (l1, ssim) = mean_scores(fits.iter().zip(self.procedural.iter().map(|s| &s.nir)));
             out.extend([
                 ("trans_proc_ssim_fit".into(), ssim),
