@@ -129,3 +129,15 @@ impl Adam {
         Ok(())
     }
 }
+
+/// The learning rate of step `t` (0-based) of `total` on half a cosine from `base` to 0: `base` at
+/// t = 0, base / 2 half-way, and base (1 + cos(pi (total - 1) / total)) / 2 at the last step (never 0
+/// inside the budget). Beyond the budget (a run extended without a new schedule) it stays at that last
+/// value.
+pub fn cosine_lr(base: f64, t: u64, total: u64) -> f64 {
+    if total == 0 {
+        return base;
+    }
+    let t = t.min(total - 1) as f64;
+    base * 0.5 * (1.0 + (std::f64::consts::PI * t / total as f64).cos())
+}

@@ -57,6 +57,16 @@ pub enum AuxTranslations {
     Recompute,
 }
 
+/// How the SMN's learning rate moves over its steps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    /// `smn_lr` throughout (the paper).
+    Constant,
+    /// Half a cosine from `smn_lr` at the first SMN step to 0 after the last one of the budget.
+    Cosine,
+}
+
 /// The disparity step 4 warps the other view with.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -248,6 +258,9 @@ pub struct TrainConfig {
     pub lr: f64,
     /// The SMN's learning rate where it differs from `lr` (0: `lr`, as the paper).
     pub smn_lr: f64,
+    /// The SMN's learning-rate schedule over the budget's SMN steps (`constant`, the paper, or
+    /// `cosine`). The schedule follows the budget, so extending a run with more iterations stretches it.
+    pub smn_lr_schedule: LrSchedule,
     pub gan_beta1: f64,
     pub gan_beta2: f64,
     pub smn_beta1: f64,
@@ -283,6 +296,7 @@ impl Default for TrainConfig {
             batch: 16,
             lr: 2e-4,
             smn_lr: 0.0,
+            smn_lr_schedule: LrSchedule::Constant,
             gan_beta1: 0.5,
             gan_beta2: 0.999,
             smn_beta1: 0.9,

@@ -108,6 +108,7 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
     }
     let mut best = dir.best_score();
     let (total, warmup) = budget(&cfg, src.len());
+    trainer.smn_steps = total.saturating_sub(warmup);
     let per_epoch = data::loader::batches_per_epoch(src.len(), cfg.train.batch);
     if trainer.step >= total {
         tracing::info!("run {} is already complete ({} of {} iterations)", run.display(), trainer.step, total);

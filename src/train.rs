@@ -16,7 +16,7 @@
 
 use crate::adam::Adam;
 use crate::checkpoint::{self, TrainState};
-use crate::config::{AuxDisparity, AuxTranslations, Config, SmnInput, Supervision, Translator};
+use crate::config::{AuxDisparity, AuxTranslations, Config, LrSchedule, SmnInput, Supervision, Translator};
 use crate::losses::{self, SmnWeights};
 use crate::models::translator::GanOutputs;
 use crate::models::{Disparities, Networks};
@@ -84,6 +84,9 @@ pub struct Trainer {
     /// The current batch's true left disparities [N,1,H,W] in pixels (NaN: none), set by the training
     /// loop before each step where `loss.aux_disparity = "truth"`.
     pub truth: Option<Tensor>,
+    /// The SMN steps of the budget (iterations after the warm-up), which `train.smn_lr_schedule`
+    /// spans; set by the training loop (0: the schedule is off and `smn_lr` stays as it is).
+    pub smn_steps: u64,
 }
 
 /// A loss term as reported: detached, in fp32, still on the device.
@@ -155,7 +158,7 @@ impl Trainer {
             pool_a: ImagePool::new(cfg.loss.pool_size),
             pool_b: ImagePool::new(cfg.loss.pool_size),
         });
-        let smn_lr = if t.smn_lr > 0.0 { t.smn_lr } else { t.lr };
+        let smn_lr = Self::smn_lr_of(cfg);
         let opt_s = Adam::new("s", &nets.smn_vs, smn_lr, (t.smn_beta1, t.smn_beta2), t.adam_eps);
         Trainer {
             cfg: cfg.clone(),
@@ -169,7 +172,21 @@ impl Trainer {
             sync_timing: false,
             pending: vec![],
             truth: None,
+            smn_steps: 0,
         }
+    }
+
+    /// The SMN's learning rate before any schedule: `train.smn_lr`, or `train.lr` where that is 0.
+    fn smn_lr_of(cfg: &Config) -> f64 {
+        if cfg.train.smn_lr > 0.0 {
+            cfg.train.smn_lr
+        } else {
+            cfg.train.lr
+        }
+    }
+
+    fn base_smn_lr(&self) -> f64 {
+        Self::smn_lr_of(&self.cfg)
     }
 
     /// The optimisers this config has, in step order (d, g, s, aux).
@@ -351,6 +368,9 @@ impl Trainer {
         let disp = self.nets.smn.forward(&x);
         let (sup_l, sup_r) = self.supervision(a, b, fake_nir_l.as_ref(), fake_vis_r.as_ref(), &disp)?;
         let sl = losses::smn_loss(&disp, &sup_l, &sup_r, &SmnWeights::from(&self.cfg.loss));
+        if self.cfg.train.smn_lr_schedule == LrSchedule::Cosine && self.smn_steps > 0 {
+            self.opt_s.lr = crate::adam::cosine_lr(self.base_smn_lr(), self.opt_s.t, self.smn_steps);
+        }
         let v = descend(&mut self.opt_s, &sl.total);
         rep.losses.extend([
             ("smn", v),

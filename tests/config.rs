@@ -84,6 +84,7 @@ fn bad_values_are_rejected_with_the_key() {
         ("model.stn_width=-1", "model.stn_width"),
         ("loss.aux_lowpass=0", "loss.aux_lowpass"),
         ("loss.aux_disparity=\"gt\"", "aux_disparity"),
+        ("train.smn_lr_schedule=\"step\"", "smn_lr_schedule"),
     ];
     for (set, needle) in cases {
         let e = format!("{:#}", Config::load(None, NONE, &[set.to_string()]).unwrap_err());

@@ -61,7 +61,13 @@ fn the_smn_alone_learns_a_known_constant_disparity() {
 fn n_steps_equal_half_plus_resume_plus_half() {
     let _g = RNG.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
-    let cfg = tiny_with(&["train.iterations=6", "train.warmup_iterations=2", "train.checkpoint_every=100"]);
+    // The SMN's cosine schedule on: its rate depends on the SMN steps done, which resume must restore.
+    let cfg = tiny_with(&[
+        "train.iterations=6",
+        "train.warmup_iterations=2",
+        "train.checkpoint_every=100",
+        "train.smn_lr_schedule=cosine",
+    ]);
     let one = tiny_run(&dir.path().join("one"), cfg.clone());
     let two = dir.path().join("two").join("run");
     let opts = |resume: bool, max: Option<u64>| xstereo::run::TrainOptions {

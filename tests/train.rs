@@ -313,3 +313,36 @@ fn a_head_pushed_out_of_range_is_reported_and_gets_no_gradient() {
     assert_eq!(read(&rep), 1.0, "every disparity at the bound, and reported so");
     assert_eq!(smn, 0.0, "the clamp passes no gradient: the dead SMN's weights stay");
 }
+
+#[test]
+fn the_cosine_schedule_lowers_the_smn_rate_by_its_formula_and_leaves_the_gan_rates() {
+    use xstereo::adam::cosine_lr;
+    assert_eq!(cosine_lr(1e-3, 0, 4), 1e-3);
+    assert!((cosine_lr(1.0, 2, 4) - 0.5).abs() < 1e-12, "half-way is half the rate");
+    let last = cosine_lr(1.0, 3, 4);
+    assert!(last > 0.0 && last < 0.2, "the last step of the budget: {last}");
+    assert_eq!(cosine_lr(1.0, 9, 4), last, "beyond the budget the rate stays at the last step's");
+
+    let (a, b) = batch();
+    let rates = |sets: &[&str]| {
+        let cfg = tiny_with(sets);
+        let mut t = Trainer::new(&cfg, Device::Cpu, 3);
+        t.smn_steps = 4;
+        let mut out = vec![];
+        for _ in 0..3 {
+            t.train_step(&a, &b, false).unwrap();
+            let g = t.gan.as_ref().unwrap();
+            assert_eq!((g.opt_d.lr, g.opt_g.lr), (cfg.train.lr, cfg.train.lr), "the GAN steps keep train.lr");
+            out.push(t.opt_s.lr);
+        }
+        out
+    };
+    let base = 4e-4;
+    let cosine = rates(&["train.smn_lr=4e-4", "train.smn_lr_schedule=cosine"]);
+    for (k, lr) in cosine.iter().enumerate() {
+        let want = cosine_lr(base, k as u64, 4);
+        assert!((lr - want).abs() < 1e-15, "SMN step {k}: rate {lr}, the schedule says {want}");
+    }
+    assert!(cosine[0] > cosine[1] && cosine[1] > cosine[2], "{cosine:?}");
+    assert_eq!(rates(&["train.smn_lr=4e-4"]), vec![base; 3], "the constant schedule keeps smn_lr");
+}
