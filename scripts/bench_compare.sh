@@ -38,6 +38,8 @@ c = tomllib.load(open(sys.argv[1], "rb"))
 m, l = c.get("model", {}), c.get("loss", {})
 flags = [f for f, on in (("--grey-nir", m.get("grey_nir", False)), ("--colour-path", m.get("stn_colour_path", False))) if on]
 flags += ["--supervision", l.get("supervision", "nir")]
+if l.get("nir_fit", False):
+    flags += ["--nir-fit", str(l.get("nir_fit_tile", 0))]
 print(m.get("stn_width", 1.0), m.get("smn_width", 1.0), l.get("pool_size", 50), m.get("stn_upsample", "transpose"),
       " ".join(flags))
 PY

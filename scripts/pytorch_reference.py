@@ -18,6 +18,10 @@ write for this iteration, so that a ratio against it means something:
   cross-spectral translation's logits (cycles included, reconstructions not);
 - `--supervision both` (`loss.supervision = "both"`, cpu-small's): the SMN's loss on both spectra at
   once, left [VIS, fake NIR] against right [fake VIS, NIR] as six-channel images, as xstereo does;
+- `--nir-fit TILE` (`loss.nir_fit`, cpu-small's, with `loss.nir_fit_tile`; 0: one map per image): the
+  left image of the NIR appearance term is a cubic colour map of the left VIS and the fake NIR fitted
+  per image (per tile, tent-blended) to the right NIR warped by the SMN's detached disparity, under
+  torch.no_grad(), in float64 with torch.linalg.solve, as `src/colour_fit.rs`;
 - `--infer-only`: no training iterations, inference alone (a quiet, short check of the inference path);
 - `--precision bf16`: torch.autocast(bfloat16) around the networks, outputs cast to fp32 for the losses
   (what xstereo's `train.precision = "bf16"` does).
@@ -25,7 +29,7 @@ Run it with the PyTorch that libtorch comes from:
 
     $(scripts/libtorch.sh)/../../../../bin/python scripts/pytorch_reference.py --width 0.25 --size 128x128 --batch 4
 """
-import argparse, json, resource, statistics, time
+import argparse, json, math, resource, statistics, time
 import torch, torch.nn as nn, torch.nn.functional as Fn
 
 
@@ -204,6 +208,62 @@ def smn_loss(disp, sl, sr):
     return ap + 0.2 * ds + 0.1 * lr
 
 
+def cubic_terms(x):
+    c = [x[:, i : i + 1] for i in range(x.shape[1])]
+    t = [torch.ones_like(c[0])]
+    for i in range(len(c)):
+        t.append(c[i])
+        for j in range(i, len(c)):
+            t.append(c[i] * c[j])
+            for k in range(j, len(c)):
+                t.append(c[i] * c[j] * c[k])
+    return torch.cat(t, 1)
+
+
+def fit_map(f, y, m, ridge=1e-9):
+    n, k, h, w = f.shape
+    x, m, y = f.double().view(n, k, h * w), m.double().view(n, 1, h * w), y.double().view(n, h * w, 1)
+    cnt = m.sum(2, keepdim=True).clamp_min(1)
+    xm = x * m
+    A = xm @ x.transpose(1, 2) / cnt + ridge * torch.eye(k, dtype=torch.float64, device=f.device)
+    c = torch.linalg.solve(A, xm @ y / cnt)
+    return (c.transpose(1, 2) @ x).view(n, 1, h, w).clamp(0, 1)
+
+
+def fit_tiled(f, y, m, tile):
+    n, k, h, w = f.shape
+    ny, nx = max(1, round(h / tile)), max(1, round(w / tile))
+    th, tw = h / ny, w / nx
+    def tent(c, t, ln):
+        lo, hi = max(0, math.floor(c - t) + 1), min(ln, math.ceil(c + t))
+        xs = torch.arange(lo, hi, dtype=torch.float64, device=f.device)
+        return lo, hi - lo, (1 - (xs + 0.5 - c).abs() / t).clamp_min(0)
+    acc = torch.zeros(n, 1, h, w, dtype=torch.float64, device=f.device)
+    wsum = torch.zeros_like(acc)
+    for i in range(ny):
+        y0, hy, wy = tent((i + 0.5) * th, th, h)
+        for j in range(nx):
+            x0, wxl, wx = tent((j + 0.5) * tw, tw, w)
+            win = lambda t: t[:, :, y0 : y0 + hy, x0 : x0 + wxl]
+            mm = win(m)
+            enough = (mm.double().sum((1, 2, 3), keepdim=True) >= 4 * k).double()
+            wt = wy.view(1, 1, hy, 1) * wx.view(1, 1, 1, wxl) * enough
+            acc[:, :, y0 : y0 + hy, x0 : x0 + wxl] += fit_map(win(f), win(y), mm) * wt
+            wsum[:, :, y0 : y0 + hy, x0 : x0 + wxl] += wt.expand(n, 1, hy, wxl)
+    out = torch.where(wsum > 1e-9, acc / wsum.clamp_min(1e-9), fit_map(f, y, m))
+    return out.clamp(0, 1)
+
+
+def nir_fit(vis, nir, fake, dl, tile):
+    """`loss.nir_fit`: vis, nir, fake in [0, 1]; dl the finest left disparity in pixels at full size."""
+    with torch.no_grad():
+        target, mask = warp(nir.mean(1, keepdim=True), dl, -1)
+        g = fake.mean(1, keepdim=True)
+        f = torch.cat([cubic_terms(vis), g * g, g**3, g], 1)
+        out = fit_tiled(f, target, mask, tile) if tile > 0 else fit_map(f, target, mask)
+        return out.float().expand(-1, nir.shape[1], -1, -1)
+
+
 class Pool:
     def __init__(s, n):
         s.n, s.imgs = n, []
@@ -244,6 +304,7 @@ def main():
     ap.add_argument("--supervision", choices=["nir", "both"], default="nir",
                     help="loss.supervision: the SMN's loss on fake NIR left / NIR right, or on both spectra at once "
                          "(left [VIS, fake NIR] against right [fake VIS, NIR], six channels, as xstereo)")
+    ap.add_argument("--nir-fit", type=int, default=-1, help="loss.nir_fit with loss.nir_fit_tile = TILE (0: one map per image; -1: off)")
     ap.add_argument("--infer-only", action="store_true", help="time inference only (no training iterations)")
     a = ap.parse_args()
     dev = torch.device(a.device)
@@ -326,10 +387,14 @@ def main():
         x = torch.cat([inorm(torch.cat([A, fbl.detach()], 1)), inorm(torch.cat([far.detach(), B], 1))], 1)
         with cast:
             disp = S(x)
+        nir_l = unit(fbl.detach())
+        if a.nir_fit >= 0:
+            d0 = Fn.interpolate(disp[0][:, 0:1].detach().float(), size=(h, w), mode="bilinear", align_corners=False) * w
+            nir_l = nir_fit(unit(A), unit(B), nir_l, d0, a.nir_fit)
         if a.supervision == "both":
-            ls = smn_loss(disp, unit(torch.cat([A, fbl.detach()], 1)), unit(torch.cat([far.detach(), B], 1)))
+            ls = smn_loss(disp, torch.cat([unit(A), nir_l], 1), unit(torch.cat([far.detach(), B], 1)))
         else:
-            ls = smn_loss(disp, unit(fbl.detach()), unit(B))
+            ls = smn_loss(disp, nir_l, unit(B))
         ls.backward()
         opt_s.step()
         sync(); t1 = time.perf_counter(); s3 = t1 - tt; tt = t1
@@ -372,7 +437,7 @@ def main():
         "peak_gpu_mib": torch.cuda.max_memory_reserved() / 2**20 if dev.type == "cuda" else None,
         "size": f"{w}x{h}", "batch": a.batch, "threads": torch.get_num_threads(), "device": a.device, "iters": a.iters,
         "step4": a.step4, "precision": a.precision, "upsample": a.upsample, "grey_nir": a.grey_nir,
-        "colour_path": a.colour_path, "supervision": a.supervision,
+        "colour_path": a.colour_path, "supervision": a.supervision, "nir_fit": a.nir_fit,
     }))
 
 
