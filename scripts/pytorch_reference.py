@@ -16,8 +16,9 @@ write for this iteration, so that a ratio against it means something:
 - zero_grad(set_to_none=True) (PyTorch 2's default), inference under torch.inference_mode();
 - `--colour-path` (`model.stn_colour_path`): a 1x1-convolution MLP of the input added to each
   cross-spectral translation's logits (cycles included, reconstructions not);
-- `--supervision both` (`loss.supervision = "both"`, cpu-small's): the SMN's loss on both spectra at
-  once, left [VIS, fake NIR] against right [fake VIS, NIR] as six-channel images, as xstereo does;
+- `--supervision both` (`loss.supervision = "both"`, cpu-small's before E51): the SMN's loss on both
+  spectra at once, left [VIS, fake NIR] against right [fake VIS, NIR] as six-channel images, as
+  xstereo does;
 - `--nir-fit TILE` (`loss.nir_fit`, cpu-small's, with `loss.nir_fit_tile`; 0: one map per image): the
   left image of the NIR appearance term is a cubic colour map of the left VIS and the fake NIR fitted
   per image (per tile, tent-blended) to the right NIR warped by the SMN's detached disparity, under
