@@ -288,6 +288,10 @@ pub struct TrainConfig {
     /// alive while the SMN trains) or `recompute` them in step 4 (one more STN forward, less memory at
     /// step 3). The same function either way.
     pub aux_translations: AuxTranslations,
+    /// The translator's steps (1, 2 and 4) run on every this many full iterations (those where the
+    /// SMN's step count is a multiple of it); the SMN's step 3 runs on every one. 1: all four steps
+    /// every iteration, as the paper. Warm-up iterations always run steps 1-2.
+    pub stn_every: u64,
 }
 
 impl Default for TrainConfig {
@@ -314,6 +318,7 @@ impl Default for TrainConfig {
             val_every: 0,
             precision: Precision::Fp32,
             aux_translations: AuxTranslations::Keep,
+            stn_every: 1,
         }
     }
 }
@@ -461,9 +466,11 @@ impl Config {
         if self.train.iterations > 0 && self.train.warmup_iterations > self.train.iterations {
             bail!("config: train.warmup_iterations exceeds train.iterations");
         }
-        for (key, v) in
-            [("train.log_every", self.train.log_every), ("train.checkpoint_every", self.train.checkpoint_every)]
-        {
+        for (key, v) in [
+            ("train.log_every", self.train.log_every),
+            ("train.checkpoint_every", self.train.checkpoint_every),
+            ("train.stn_every", self.train.stn_every),
+        ] {
             if v == 0 {
                 bail!("config: {key} must be at least 1");
             }

@@ -5,7 +5,8 @@
 //!   3. the SMN on L_SMN, its inputs and supervision the STN's outputs, detached (STN frozen);
 //!   4. F, G_A, G_B on the auxiliary loss, the SMN's disparity detached (SMN frozen).
 //!
-//! Warm-up iterations run steps 1-2 only. The STN's inputs are flipped horizontally with probability
+//! Warm-up iterations run steps 1-2 only. With `train.stn_every = k` above 1, steps 1, 2 and 4 run on
+//! every k-th full iteration and step 3 on every one (the paper: k = 1). The STN's inputs are flipped horizontally with probability
 //! flip_prob (each image on its own); the SMN's never (a flip breaks the stereo geometry).
 //! This is the only module that freezes, detaches and steps optimisers.
 //!
@@ -251,6 +252,12 @@ impl Trainer {
         crate::models::smn_input_of(a, b, translations)
     }
 
+    /// Whether this full iteration runs the translator's steps (`train.stn_every`): the SMN's steps
+    /// so far are a multiple of it (so `--resume`, which restores the SMN's Adam, keeps the rhythm).
+    fn stn_turn(&self) -> bool {
+        self.opt_s.t.is_multiple_of(self.cfg.train.stn_every.max(1))
+    }
+
     /// Whether the SMN part of this config needs the STN's translations.
     fn needs_translations(&self) -> bool {
         self.nets.gan.is_some()
@@ -265,17 +272,18 @@ impl Trainer {
     pub fn train_step(&mut self, a: &Tensor, b: &Tensor, warmup: bool) -> Result<StepReport> {
         let mut rep = StepReport::default();
         let mut t0 = self.lap_start();
-        let gan = self.gan_forward(a, b);
+        let stn_turn = warmup || self.stn_turn();
+        let gan = if stn_turn { self.gan_forward(a, b) } else { None };
         if let Some(pass) = &gan {
             self.step_discriminators(pass, &mut rep)?;
             (rep.step_s[0], rep.step_peak_mb[0]) = self.lap(&mut t0);
             self.step_translators(pass, &mut rep)?;
             (rep.step_s[1], rep.step_peak_mb[1]) = self.lap(&mut t0);
         }
-        if gan.is_none() || !warmup {
+        if self.gan.is_none() || !warmup {
             let smn = self.step_smn(a, b, &mut rep)?;
             (rep.step_s[2], rep.step_peak_mb[2]) = self.lap(&mut t0);
-            if self.has_aux() {
+            if self.has_aux() && stn_turn {
                 self.step_aux(a, b, &smn, &mut rep)?;
                 (rep.step_s[3], rep.step_peak_mb[3]) = self.lap(&mut t0);
             }
@@ -286,12 +294,20 @@ impl Trainer {
         Ok(rep)
     }
 
-    /// Reads the pending loss terms back (one host synchronisation) and clears them: the last
-    /// iteration's values, or an error naming the iteration and term of the first non-finite one.
+    /// Reads the pending loss terms back (one host synchronisation) and clears them: each term's value
+    /// at the last iteration that had it (with `train.stn_every` above 1 the translator's terms are
+    /// not in every iteration), in the order of their first appearance; or an error naming the
+    /// iteration and term of the first non-finite one.
     pub fn flush(&mut self) -> Result<Vec<(&'static str, f64)>> {
         let values = read_back(&std::mem::take(&mut self.pending))?;
-        let last = values.last().map(|v| v.0);
-        Ok(values.into_iter().filter(|v| Some(v.0) == last).map(|v| (v.1, v.2)).collect())
+        let mut latest: Vec<(&'static str, f64)> = vec![];
+        for (_, k, v) in values {
+            match latest.iter_mut().find(|(name, _)| *name == k) {
+                Some(slot) => slot.1 = v,
+                None => latest.push((k, v)),
+            }
+        }
+        Ok(latest)
     }
 
     /// The STN's forward pass for the GAN steps, on randomly flipped inputs (None without an STN).
@@ -353,7 +369,7 @@ impl Trainer {
     /// Step 3: the SMN on L_SMN, its inputs and supervision the STN's translations of the unflipped
     /// views, detached (no gradient reaches the STN).
     pub fn step_smn(&mut self, a: &Tensor, b: &Tensor, rep: &mut StepReport) -> Result<SmnPass> {
-        let keep = self.has_aux() && self.cfg.train.aux_translations == AuxTranslations::Keep;
+        let keep = self.has_aux() && self.stn_turn() && self.cfg.train.aux_translations == AuxTranslations::Keep;
         let stn = self.nets.stn().filter(|_| self.needs_translations());
         let (fake_nir_l, fake_vis_r) = if let Some(stn) = stn {
             // With the auxiliary loss on and `keep`, keep the graph: step 4 trains the STN through

@@ -315,6 +315,36 @@ fn a_head_pushed_out_of_range_is_reported_and_gets_no_gradient() {
 }
 
 #[test]
+fn stn_every_runs_the_translator_steps_on_every_kth_full_iteration_and_the_smn_on_each() {
+    let cfg = tiny_with(&["train.stn_every=3"]);
+    let mut t = Trainer::new(&cfg, Device::Cpu, 2);
+    let (a, b) = batch();
+    t.train_step(&a, &b, true).unwrap();
+    let mut stn_ran = vec![];
+    for _ in 0..6 {
+        let s = snap(&t.nets);
+        let rep = t.train_step(&a, &b, false).unwrap();
+        let (stn, disc, smn) = deltas(&t.nets, &s);
+        assert!(smn > 0.0, "the SMN steps on every full iteration");
+        assert_eq!(stn > 0.0, disc > 0.0, "steps 1-2 run together (stn {stn}, disc {disc})");
+        assert_eq!(rep.step_s[0] > 0.0, stn > 0.0, "step 1's time is reported exactly when it ran");
+        stn_ran.push(stn > 0.0);
+    }
+    assert_eq!(stn_ran, [true, false, false, true, false, false], "full iterations 0 and 3 of 0..6");
+    // The last iteration had no translator step: the log still carries the translator's latest terms.
+    let logged: Vec<&str> = t.flush().unwrap().into_iter().map(|(k, _)| k).collect();
+    for k in ["d", "g", "smn", "aux"] {
+        assert!(logged.contains(&k), "{k} logged: {logged:?}");
+    }
+    let g = t.gan.as_ref().unwrap();
+    assert_eq!((t.opt_s.t, g.opt_d.t, g.opt_g.t, g.opt_aux.as_ref().unwrap().t), (6, 3, 3, 2));
+    let tiny = common::repo().join("configs/tiny.toml");
+    let err = xstereo::config::Config::load(Some(&tiny), &[] as &[&std::path::Path], &["train.stn_every=0".into()]);
+    let e = format!("{:#}", err.unwrap_err());
+    assert!(e.contains("train.stn_every"), "{e}");
+}
+
+#[test]
 fn the_cosine_schedule_lowers_the_smn_rate_by_its_formula_and_leaves_the_gan_rates() {
     use xstereo::adam::cosine_lr;
     assert_eq!(cosine_lr(1e-3, 0, 4), 1e-3);
