@@ -142,7 +142,8 @@ fn bench_prints_one_json_line_with_its_figures() {
     let common =
         ["--config", cfg, "--size", "64x64", "--iters", "1", "--warmup", "1", "--device", "cpu", "--threads", "1"];
     let run = |what: &str| {
-        let o = xstereo(&[&["bench", "--what", what][..], &common[..]].concat());
+        // With the translator on every 4th iteration in the config, bench still times all four steps.
+        let o = xstereo(&[&["bench", "--what", what, "--set", "train.stn_every=4"][..], &common[..]].concat());
         assert!(o.status.success(), "bench --what {what}: {}", String::from_utf8_lossy(&o.stderr));
         let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("one JSON line");
         v

@@ -1,5 +1,6 @@
 //! `xstereo bench`: what a training iteration and an inference cost on this machine. The median
-//! seconds of each of the four steps and of a whole iteration (after warm-up iterations), the latency
+//! seconds of each of the four steps and of a whole iteration of all four (`train.stn_every` is set to
+//! 1 here; after warm-up iterations), the latency
 //! of one inference pair (translator + SMN + upsampling, as `infer` runs it), the time the trainer
 //! waited for data, the peak resident memory (of the whole run, of each step and of inference, so that
 //! the step that sets the peak is known) and, on CUDA, the peak GPU memory of this process
@@ -108,6 +109,9 @@ pub fn bench_train(
     let mut loader = Loader::new(src, Prepare::from_config(cfg), opts);
     let gpu = GpuMemoryWatch::start(device);
     crate::device::tune_for(device);
+    // Every timed iteration runs all four steps (the paper's iteration, and the reference's), whatever
+    // `train.stn_every` the config trains with.
+    let cfg = &Config { train: crate::config::TrainConfig { stn_every: 1, ..cfg.train.clone() }, ..cfg.clone() };
     let mut trainer = Trainer::new(cfg, device, seed);
     trainer.sync_timing = true;
     let (mut it_s, mut steps): (Vec<f64>, [Vec<f64>; 4]) = (vec![], Default::default());
