@@ -6,8 +6,9 @@
 //!   4. F, G_A, G_B on the auxiliary loss, the SMN's disparity detached (SMN frozen).
 //!
 //! Warm-up iterations run steps 1-2 only. With `train.stn_every = k` above 1, steps 1, 2 and 4 run on
-//! every k-th full iteration and step 3 on every one (the paper: k = 1). The STN's inputs are flipped horizontally with probability
-//! flip_prob (each image on its own); the SMN's never (a flip breaks the stereo geometry).
+//! every k-th full iteration and step 3 on every one (the paper: k = 1). The STN's inputs are flipped
+//! horizontally with probability flip_prob (each image on its own); the SMN's never (a flip breaks the
+//! stereo geometry).
 //! This is the only module that freezes, detaches and steps optimisers.
 //!
 //! No step reads a value back to the host: loss terms stay on the device as detached scalars in the
