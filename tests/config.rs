@@ -85,6 +85,7 @@ fn bad_values_are_rejected_with_the_key() {
         ("loss.aux_lowpass=0", "loss.aux_lowpass"),
         ("loss.aux_disparity=\"gt\"", "aux_disparity"),
         ("train.smn_lr_schedule=\"step\"", "smn_lr_schedule"),
+        ("train.stn_every=0", "train.stn_every"),
     ];
     for (set, needle) in cases {
         let e = format!("{:#}", Config::load(None, NONE, &[set.to_string()]).unwrap_err());

@@ -338,10 +338,6 @@ fn stn_every_runs_the_translator_steps_on_every_kth_full_iteration_and_the_smn_o
     }
     let g = t.gan.as_ref().unwrap();
     assert_eq!((t.opt_s.t, g.opt_d.t, g.opt_g.t, g.opt_aux.as_ref().unwrap().t), (6, 3, 3, 2));
-    let tiny = common::repo().join("configs/tiny.toml");
-    let err = xstereo::config::Config::load(Some(&tiny), &[] as &[&std::path::Path], &["train.stn_every=0".into()]);
-    let e = format!("{:#}", err.unwrap_err());
-    assert!(e.contains("train.stn_every"), "{e}");
 }
 
 #[test]

@@ -1,13 +1,13 @@
 //! `xstereo bench`: what a training iteration and an inference cost on this machine. The median
 //! seconds of each of the four steps and of a whole iteration of all four (`train.stn_every` is set to
-//! 1 here; after warm-up iterations), the latency
-//! of one inference pair (translator + SMN + upsampling, as `infer` runs it), the time the trainer
-//! waited for data, the peak resident memory (of the whole run, of each step and of inference, so that
-//! the step that sets the peak is known) and, on CUDA, the peak GPU memory of this process
-//! (sampled with `nvidia-smi` every 20 ms; tch exposes no allocator statistics), as one JSON line.
+//! 1 here; after warm-up iterations), the latency of one inference pair (translator + SMN +
+//! upsampling, as `infer` runs it), the time the trainer waited for data, the peak resident memory
+//! (of the whole run, of each step and of inference, so that the step that sets the peak is known)
+//! and, on CUDA, the peak GPU memory of this process (sampled with `nvidia-smi` every 20 ms; tch
+//! exposes no allocator statistics), as one JSON line.
 //! `--what losses` times the warper and the SMN loss alone, forward and backward.
 
-use crate::config::Config;
+use crate::config::{Config, TrainConfig};
 use crate::data::{
     loader::{Loader, LoaderOptions},
     procedural::ProceduralSource,
@@ -111,7 +111,7 @@ pub fn bench_train(
     crate::device::tune_for(device);
     // Every timed iteration runs all four steps (the paper's iteration, and the reference's), whatever
     // `train.stn_every` the config trains with.
-    let cfg = &Config { train: crate::config::TrainConfig { stn_every: 1, ..cfg.train.clone() }, ..cfg.clone() };
+    let cfg = &Config { train: TrainConfig { stn_every: 1, ..cfg.train.clone() }, ..cfg.clone() };
     let mut trainer = Trainer::new(cfg, device, seed);
     trainer.sync_timing = true;
     let (mut it_s, mut steps): (Vec<f64>, [Vec<f64>; 4]) = (vec![], Default::default());
