@@ -20,12 +20,12 @@
 //!
 //! Every value is a flat `(name, number)` so that it goes into `metrics.jsonl` and the curves as is.
 
-use crate::config::{Config, ValFormat};
+use crate::config::{Config, Spectrum, ValFormat};
 use crate::data::folder::FolderSource;
 use crate::data::nir::NirModel;
 use crate::data::pitts::PittsSource;
-use crate::data::procedural::{scene_views, ProceduralSource};
-use crate::data::PairSource;
+use crate::data::procedural::{pair_of, scene_views};
+use crate::data::{MemorySource, PairSource};
 use crate::eval::{
     dense_metrics, eval_dense, eval_pitts, mean_dense, oracle_constant, untrained_constant, DenseMetrics,
 };
@@ -64,6 +64,9 @@ pub struct Validator {
     pub aligned: Vec<AlignedPair>,
     /// Procedural validation scenes (up to `data.translation_count`).
     pub procedural: Vec<ProceduralScene>,
+    /// Whether `procedural[i]` is pair i of `matching` (left VIS, right NIR): its disparity from the
+    /// matching pass then serves the fit's scores too.
+    pub shared_views: bool,
     /// Reference scores computed once (constants, grey, cubic model).
     pub references: Vec<(String, f64)>,
 }
@@ -166,15 +169,19 @@ pub fn supervision_ratio(left: &Image, right: &Image, gt: &crate::io::Pfm, wt: &
 
 /// The left view's NIR as `loss.nir_fit` gives it to the SMN, for a validation scene: its colour map
 /// (and that of `fake`, the scene's fake NIR, where the fit takes it) fitted to the right NIR through
-/// the networks' own predicted disparity.
+/// the networks' own predicted disparity (`disp`, where the matching pass has it already).
 fn fitted_nir(
     nets: &Networks,
     cfg: &Config,
     device: Device,
     s: &ProceduralScene,
     fake: Option<&Image>,
+    disp: Option<&crate::io::Pfm>,
 ) -> Result<Image> {
-    let d = infer::disparity(nets, cfg, device, &s.vis, &s.right_nir)?;
+    let d = match disp {
+        Some(d) => d.clone(),
+        None => infer::disparity(nets, cfg, device, &s.vis, &s.right_nir)?,
+    };
     let fake = fake.map(|f| f.to_tensor());
     let d = tch::Tensor::from_slice(&d.data).view([1, 1, d.h as i64, d.w as i64]);
     let fit = crate::colour_fit::nir_through_disparity(
@@ -192,11 +199,31 @@ impl Validator {
     pub fn open(cfg: &Config) -> Result<Option<Validator>> {
         let d = &cfg.data;
         let (w, h) = (d.width as usize, d.height as usize);
+        // Procedural scenes are rendered once, here, for the matching pairs and the translation scores.
+        let views: Vec<_> = match d.val {
+            ValFormat::Procedural => (0..d.val_count as u64).map(|i| scene_views(d.val_seed, i, w, h)).collect(),
+            _ => vec![],
+        };
+        let procedural: Vec<ProceduralScene> = views
+            .iter()
+            .take(d.translation_count)
+            .map(|v| ProceduralScene {
+                vis: v.left_vis.clone(),
+                nir: v.left_nir.clone(),
+                right_nir: v.right_nir.clone(),
+                disp: v.disp.clone(),
+            })
+            .collect();
+        let shared_views = d.procedural_right == Spectrum::Nir;
         let matching = match d.val {
             ValFormat::None => None,
-            ValFormat::Procedural => Some(Matching::Dense(Arc::new(
-                ProceduralSource::new(d.val_count, d.val_seed, w, h).with_right(d.procedural_right),
-            ))),
+            ValFormat::Procedural => Some(Matching::Dense(Arc::new(MemorySource(
+                views
+                    .into_iter()
+                    .enumerate()
+                    .map(|(i, v)| pair_of(v, d.val_seed, i as u64, d.procedural_right))
+                    .collect(),
+            )))),
             ValFormat::Folder => Some(Matching::Dense(Arc::new(FolderSource::open(Path::new(&d.val_root))?))),
             ValFormat::List => Some(Matching::Dense(Arc::new(FolderSource::open_list(Path::new(&d.val_root))?))),
             ValFormat::Pittsstereo => Some(Matching::Pitts(PittsSource::open(Path::new(&d.val_root), None, true)?)),
@@ -206,20 +233,10 @@ impl Validator {
         } else {
             read_aligned(Path::new(&d.translation_root), d.translation_count, w, h)?
         };
-        let procedural = if d.val == ValFormat::Procedural {
-            (0..d.val_count.min(d.translation_count) as u64)
-                .map(|i| {
-                    let v = scene_views(d.val_seed, i, w, h);
-                    ProceduralScene { vis: v.left_vis, nir: v.left_nir, right_nir: v.right_nir, disp: v.disp }
-                })
-                .collect()
-        } else {
-            vec![]
-        };
         if matching.is_none() && aligned.is_empty() {
             return Ok(None);
         }
-        let mut v = Validator { matching, aligned, procedural, references: vec![] };
+        let mut v = Validator { matching, aligned, procedural, shared_views, references: vec![] };
         v.references = v.reference_scores(cfg)?;
         Ok(Some(v))
     }
@@ -287,8 +304,18 @@ impl Validator {
     pub fn run(&self, nets: &Networks, cfg: &Config, device: Device) -> Result<Vec<(String, f64)>> {
         let mut out = vec![];
         let predict = |p: &crate::data::RawPair| infer::disparity(nets, cfg, device, &p.left, &p.right);
+        // The matching pass's disparities, in pair order, where the procedural scenes are its pairs.
+        let mut matched = vec![];
         match &self.matching {
             Some(Matching::Dense(src)) => {
+                let keep = self.shared_views && !self.procedural.is_empty();
+                let predict = |p: &crate::data::RawPair| {
+                    let d = predict(p)?;
+                    if keep {
+                        matched.push(d.clone());
+                    }
+                    Ok(d)
+                };
                 let r = eval_dense(src.as_ref(), predict, || {})?;
                 out.extend(dense_values("val", &r.mean));
             }
@@ -331,7 +358,7 @@ impl Validator {
             // networks' own disparity, scored like the fake NIR.
             let fakes = proc_fakes.as_ref().filter(|_| cfg.loss.nir_fit_fake);
             let fits = (0..self.procedural.len())
-                .map(|i| fitted_nir(nets, cfg, device, &self.procedural[i], fakes.map(|f| &f[i])))
+                .map(|i| fitted_nir(nets, cfg, device, &self.procedural[i], fakes.map(|f| &f[i]), matched.get(i)))
                 .collect::<Result<Vec<_>>>()?;
             let (l1, ssim) = mean_scores(fits.iter().zip(self.procedural.iter().map(|s| &s.nir)));
             out.extend([

@@ -279,3 +279,34 @@ fn eval_scores_the_translator_on_aligned_pairs_beside_grey_and_the_cubic_model()
     assert_eq!(rows.len(), 3);
     assert!(rows.iter().all(|r| r["l1"].as_f64().is_some_and(|v| (0.0..=1.0).contains(&v))));
 }
+
+#[test]
+fn validation_renders_its_scenes_once_and_the_fit_reuses_the_matching_disparities_to_the_same_values() {
+    let cfg = tiny_with(&[
+        "data.val=\"procedural\"",
+        "data.val_count=3",
+        "data.val_seed=77",
+        "loss.nir_fit=true",
+        "loss.nir_fit_tile=8",
+    ]);
+    let mut v = Validator::open(&cfg).unwrap().expect("a validator");
+    // The matching pairs are the procedural scenes as the training source renders them.
+    let Some(xstereo::validate::Matching::Dense(src)) = &v.matching else { panic!("dense matching") };
+    let (w, h) = (cfg.data.width as usize, cfg.data.height as usize);
+    for i in 0..3 {
+        let (p, q) = (src.load(i).unwrap(), scene_with(77, i as u64, w, h, Spectrum::Nir));
+        assert_eq!((p.name.as_str(), &p.left, &p.right), (q.name.as_str(), &q.left, &q.right));
+        assert_eq!(p.disp.as_ref().unwrap().data, q.disp.as_ref().unwrap().data);
+    }
+    assert!(v.shared_views && v.procedural.len() == 3);
+    tch::manual_seed(5);
+    let nets = Networks::new(&cfg, Device::Cpu);
+    let reused = v.run(&nets, &cfg, Device::Cpu).unwrap();
+    v.shared_views = false;
+    let fresh = v.run(&nets, &cfg, Device::Cpu).unwrap();
+    assert!(reused.iter().any(|(k, _)| k == "sup_nir_ratio_fit"), "{reused:?}");
+    assert_eq!(reused, fresh);
+    // The same-spectrum control's right views are VIS, not the scenes' NIR: nothing to share.
+    let ctrl = tiny_with(&["data.val=\"procedural\"", "data.val_count=2", "data.procedural_right=\"vis\""]);
+    assert!(!Validator::open(&ctrl).unwrap().unwrap().shared_views);
+}

@@ -38,6 +38,21 @@ pub trait PairSource: Send + Sync {
     fn load(&self, i: usize) -> Result<RawPair>;
 }
 
+/// Pairs held in memory (validation scenes rendered once, not at every validation).
+pub struct MemorySource(pub Vec<RawPair>);
+
+impl PairSource for MemorySource {
+    fn len(&self) -> usize {
+        self.0.len()
+    }
+    fn name(&self, i: usize) -> String {
+        self.0[i].name.clone()
+    }
+    fn load(&self, i: usize) -> Result<RawPair> {
+        Ok(self.0[i].clone())
+    }
+}
+
 /// Checks the channel counts and that left and right agree in size, naming the files.
 pub fn check_pair(p: &RawPair) -> Result<()> {
     if p.left.c != 3 && p.left.c != 1 {
