@@ -351,7 +351,8 @@ pub struct DataConfig {
     pub val: ValFormat,
     /// Root (folder, list file or PittsStereo tree) of the validation pairs.
     pub val_root: String,
-    /// Procedural validation: scene count and seed.
+    /// Procedural validation: scene count and seed. The scenes are rendered once and kept in memory
+    /// (about 44 bytes a pixel: 0.7 MB a scene at 128x128, 8.7 MB at 512x384).
     pub val_count: usize,
     pub val_seed: u64,
     /// Pixel-aligned RGB/NIR pairs (`<key>_rgb.*`, `<key>_nir.*`) that score the translator during

@@ -214,7 +214,7 @@ impl Validator {
                 disp: v.disp.clone(),
             })
             .collect();
-        let shared_views = d.procedural_right == Spectrum::Nir;
+        let shared_views = d.val == ValFormat::Procedural && d.procedural_right == Spectrum::Nir;
         let matching = match d.val {
             ValFormat::None => None,
             ValFormat::Procedural => Some(Matching::Dense(Arc::new(MemorySource(
