@@ -10,21 +10,15 @@ two), at object boundaries, or on plain surfaces.
 Usage: scripts/error_regions.py SCENES PRED
   SCENES: folders <scene>/disp.pfm (e.g. `xstereo simulate procedural --out SCENES`)
   PRED:   <scene>.pfm per scene (e.g. `xstereo infer --folder SCENES --out-dir PRED`)
-Needs numpy (the venv scripts/protocol.sh makes: ~/.cache/xstereo/sgbm-venv/bin/python).
+Needs numpy and OpenCV, as scripts/sgbm.py, whose PFM reader it uses (the venv scripts/protocol.sh
+makes: ~/.cache/xstereo/sgbm-venv/bin/python).
 """
 import os
 import sys
 
 import numpy as np
 
-
-def read_pfm(path):
-    with open(path, "rb") as f:
-        f.readline()
-        w, h = map(int, f.readline().split())
-        scale = float(f.readline())
-        d = np.frombuffer(f.read(), dtype="<f4" if scale < 0 else ">f4").reshape(h, w)
-    return np.flipud(d).astype(np.float64)
+from sgbm import read_pfm  # the PFM reader of the SGBM baseline beside this script
 
 
 def regions(g):

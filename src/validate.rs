@@ -178,9 +178,13 @@ fn fitted_nir(
     fake: Option<&Image>,
     disp: Option<&crate::io::Pfm>,
 ) -> Result<Image> {
+    let inferred;
     let d = match disp {
-        Some(d) => d.clone(),
-        None => infer::disparity(nets, cfg, device, &s.vis, &s.right_nir)?,
+        Some(d) => d,
+        None => {
+            inferred = infer::disparity(nets, cfg, device, &s.vis, &s.right_nir)?;
+            &inferred
+        }
     };
     let fake = fake.map(|f| f.to_tensor());
     let d = tch::Tensor::from_slice(&d.data).view([1, 1, d.h as i64, d.w as i64]);
@@ -308,10 +312,11 @@ impl Validator {
         let mut matched = vec![];
         match &self.matching {
             Some(Matching::Dense(src)) => {
-                let keep = self.shared_views && !self.procedural.is_empty();
+                // Only the first `procedural.len()` pairs are procedural scenes the fit scores.
+                let keep = if self.shared_views { self.procedural.len() } else { 0 };
                 let predict = |p: &crate::data::RawPair| {
                     let d = predict(p)?;
-                    if keep {
+                    if matched.len() < keep {
                         matched.push(d.clone());
                     }
                     Ok(d)
