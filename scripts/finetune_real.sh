@@ -11,6 +11,8 @@
 # Usage: scripts/finetune_real.sh PROTOCOL_OUT BENCH_OUT [extra settings of the fine-tuning, e.g.
 #        --set train.iterations=200]; PROTOCOL_OUT from scripts/protocol.sh, BENCH_OUT from
 #        scripts/benchmark.sh (its rendered test and training scenes and its table's constants).
+#        FINETUNE_OUT=DIR writes the runs and the table there (default BENCH_OUT/finetune), so that
+#        another fine-tuning budget can sit beside the first.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 proto="${1:?usage: scripts/finetune_real.sh PROTOCOL_OUT BENCH_OUT [--set ...]}"
@@ -23,7 +25,7 @@ done
 eval "$(scripts/libtorch.sh --env)"
 cargo build --release --quiet
 bin=target/release/xstereo
-out="$bench/finetune"
+out="${FINETUNE_OUT:-$bench/finetune}"
 mkdir -p "$out"
 # The unlabeled test pairs: images only.
 rm -rf "$out/pairs" "$out/val"

@@ -45,7 +45,7 @@ impl Adam {
     pub fn minimise(&mut self, loss: &Tensor) {
         let params: Vec<&Tensor> = self.params.iter().map(|(_, p)| p).collect();
         let grads = Tensor::run_backward(&[loss], &params, false, false);
-        self.step(&grads);
+        self.step_owned(grads);
     }
 
     /// Parameter `i`'s slice of a flat vector, in the parameter's shape.
@@ -57,6 +57,16 @@ impl Adam {
     /// One update of every parameter from its gradient, `grads` in the order of the parameters (an
     /// undefined gradient, a parameter the loss does not reach, leaves that parameter alone).
     pub fn step(&mut self, grads: &[Tensor]) {
+        self.step_owned(grads.iter().map(|g| g.shallow_clone()).collect());
+    }
+
+    /// `step`, owning the gradients so that their memory goes as soon as they are copied into one
+    /// flat vector. That vector then serves as the only work buffer: g, then g^2, then the
+    /// denominator, then the step, each in place. So the update holds one gradient-sized tensor
+    /// besides the moments (a straightforward form holds four or five at once: the gradients, their
+    /// flat copy, its square, the denominator and the step; 0.7 GB for the paper-width SMN), and
+    /// computes the same operations in the same order, so the same values to the bit.
+    fn step_owned(&mut self, grads: Vec<Tensor>) {
         assert_eq!(grads.len(), self.params.len(), "one gradient per parameter");
         self.t += 1;
         let bc1 = 1.0 - self.beta1.powi(self.t as i32);
@@ -75,12 +85,19 @@ impl Adam {
                 }
                 return;
             }
-            let flat: Vec<Tensor> = grads.iter().map(|g| g.reshape([-1])).collect();
-            let g = Tensor::cat(&flat, 0);
+            let mut g = Tensor::cat(&grads.iter().map(|g| g.reshape([-1])).collect::<Vec<_>>(), 0);
+            drop(grads);
             let (mut m, mut v) = (self.m.shallow_clone(), self.v.shallow_clone());
-            let update = self.moments_update(&mut m, &mut v, &g, bc2_sqrt, step_size);
+            let _ = m.lerp_(&g, 1.0 - self.beta1);
+            let _ = g.square_();
+            let _ = v.lerp_(&g, 1.0 - self.beta2);
+            let _ = v.sqrt_out(&g);
+            let _ = g.g_div_scalar_(bc2_sqrt);
+            let _ = g.g_add_scalar_(self.eps);
+            let _ = m.div_out(&g, &g);
+            let _ = g.g_mul_scalar_(step_size);
             for i in 0..self.params.len() {
-                let u = self.slice(&update, i);
+                let u = self.slice(&g, i);
                 let _ = self.params[i].1.g_sub_(&u);
             }
         });

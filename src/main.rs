@@ -221,6 +221,10 @@ struct BenchArgs {
     /// Untimed iterations first.
     #[arg(long, default_value_t = 2)]
     warmup: usize,
+    /// Timed inference passes (0: as many as --iters, at least 3); with --iters 0 a quiet check of
+    /// inference alone.
+    #[arg(long, default_value_t = 0)]
+    infer_passes: usize,
 }
 
 #[derive(Subcommand)]
@@ -651,7 +655,7 @@ fn bench_cmd(g: &Global, a: BenchArgs, threads: usize) -> Result<()> {
     let (w, h) = a.size.unwrap_or((512, 384));
     let (w, h, n) = (w as i64, h as i64, c.train.batch as i64);
     let v = match a.what {
-        BenchWhat::Train => bench::bench_train(&c, d, g.seed, a.warmup, a.iters, threads)?,
+        BenchWhat::Train => bench::bench_train(&c, d, g.seed, a.warmup, a.iters, a.infer_passes, threads)?,
         BenchWhat::Losses => bench::bench_losses(d, n, w, h, a.iters, threads),
         BenchWhat::Convs => bench::bench_convs(d, n, c.model.stn_width, w, h, a.iters, threads),
     };

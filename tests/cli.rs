@@ -156,6 +156,26 @@ fn bench_prints_one_json_line_with_its_figures() {
         assert!(v["steps_s"][step].as_f64().is_some_and(|x| x > 0.0), "train: step {step} in {v}");
     }
     assert_eq!(v["size"], "64x64");
+    // --iters 1 times at least 3 inference passes; --infer-passes sets the count, and with --iters 0
+    // inference is timed alone.
+    assert_eq!(v["infer_passes"], 3, "{v}");
+    let o = xstereo(&[
+        "bench",
+        "--config",
+        cfg,
+        "--size",
+        "64x64",
+        "--iters",
+        "0",
+        "--infer-passes",
+        "2",
+        "--device",
+        "cpu",
+    ]);
+    assert!(o.status.success(), "bench --iters 0: {}", String::from_utf8_lossy(&o.stderr));
+    let alone: serde_json::Value = serde_json::from_slice(&o.stdout).expect("one JSON line");
+    assert_eq!(alone["infer_passes"], 2, "{alone}");
+    assert!(alone["infer_s"].as_f64().is_some_and(|x| x > 0.0) && alone["iteration_s"].is_null(), "{alone}");
     let v = run("convs");
     for form in
         ["res_conv_libtorch", "res_conv_winograd_rows", "res_conv_winograd_tiles", "head_libtorch", "head_narrow_conv"]

@@ -300,4 +300,12 @@ fn winograd_forms_compute_the_same_convolution_and_gradients() {
     for y in [&with_graph, &frozen] {
         assert!(max_abs_diff(y, &plain) < 1e-5 * scale, "differs by {} at scale {scale}", max_abs_diff(y, &plain));
     }
+    // `XSTEREO_WINOGRAD=frozen`: the tile form where no graph is recorded, the plain convolution (bit for
+    // bit, keeping what it keeps) where one is.
+    use xstereo::models::winograd::{conv3x3_with, Forms};
+    let recorded = conv3x3_with(&xp, &wt, Some(&b), Forms::Frozen);
+    assert!(recorded.requires_grad());
+    assert_eq!(max_abs_diff(&recorded, &plain), 0.0);
+    let unrecorded = tch::no_grad(|| conv3x3_with(&xp, &wt, Some(&b), Forms::Frozen));
+    assert_eq!(max_abs_diff(&unrecorded, &frozen), 0.0);
 }

@@ -89,13 +89,16 @@ fn sync(device: Device) {
     }
 }
 
-/// Times `iters` full iterations (all four steps) after `warm` untimed ones, and inference.
+/// Times `iters` full iterations (all four steps) after `warm` untimed ones, and `infer_passes`
+/// inference passes (0: `iters`, at least 3).
+#[allow(clippy::too_many_arguments)]
 pub fn bench_train(
     cfg: &Config,
     device: Device,
     seed: u64,
     warm: usize,
     iters: usize,
+    infer_passes: usize,
     threads: usize,
 ) -> Result<serde_json::Value> {
     let (w, h) = cfg.input_size();
@@ -148,7 +151,8 @@ pub fn bench_train(
     crate::device::reset_peak_rss();
     // At least one untimed pass: the first call at a new shape pays oneDNN's kernel generation.
     let inf_warm = warm.max(1);
-    for i in 0..inf_warm + iters.max(3) {
+    let passes = if infer_passes > 0 { infer_passes } else { iters.max(3) };
+    for i in 0..inf_warm + passes {
         let t0 = Instant::now();
         let d = predict(&trainer.nets, cfg, &a, &b);
         let px = tch::no_grad(|| finest_pixels(&d, rh, rw));
@@ -179,6 +183,7 @@ pub fn bench_train(
         "threads": threads,
         "device": device_name(device),
         "iters": iters,
+        "infer_passes": passes,
         "translator": cfg.model.translator,
         "precision": cfg.train.precision,
     }))

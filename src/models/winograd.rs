@@ -11,11 +11,12 @@
 //!   matrix products over channels. Its backward pass needs the transformed input, 4x the input's size.
 //!   About 40 % less time forward + backward; used where no graph is recorded (inference, frozen passes).
 //! - `rows`, F(2, 3) down the rows and a 1x3 convolution along them: 24 multiplications instead of 36,
-//!   one grouped convolution. It keeps 2x the input. About 23 % less time; used where a graph is
-//!   recorded, so that training keeps its memory below PyTorch's.
+//!   one grouped convolution. It keeps 2x the input (the plain convolution keeps it once: at the
+//!   paper's widths this sets the peak memory above PyTorch's, README "Speed"). About 23 % less time;
+//!   used where a graph is recorded unless `XSTEREO_WINOGRAD=frozen` keeps the plain one there.
 //!
 //! Elsewhere (few channels, few tiles, odd sizes, CUDA, and CPUs with AVX-512, whose oneDNN kernels
-//! beat both forms: `enabled`) the plain convolution is as fast or faster, and `conv3x3` takes it.
+//! beat both forms: `forms`) the plain convolution is as fast or faster, and `conv3x3` takes it.
 
 use tch::{Device, Kind, Tensor};
 
@@ -38,18 +39,31 @@ pub fn suits(xp: &Tensor) -> bool {
     h > 0 && w > 0 && h % 2 == 0 && w % 2 == 0 && c >= MIN_CHANNELS && n * (h / 2) * (w / 2) >= 2 * c
 }
 
-/// Whether this machine uses the Winograd forms at all: `XSTEREO_WINOGRAD=on` or `off`, or by default
-/// only on x86 CPUs without AVX-512. Measured both ways: on an AMD EPYC (Zen 1, AVX2) oneDNN's
-/// direct 3x3 convolutions ran at the machine's GEMM peak and the forms took the paper preset's
-/// iteration to 0.80 of PyTorch's; on an Intel Xeon with AVX-512 and AMX, oneDNN's own kernels are
-/// faster (256x192, paper widths: iteration 9.5 s against 10.3 s, inference 0.66 s against 0.85 s,
-/// peak memory 3.5 against 3.9 GB without the forms).
-pub fn enabled() -> bool {
-    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *ON.get_or_init(|| match std::env::var("XSTEREO_WINOGRAD").as_deref() {
-        Ok("on") => true,
-        Ok("off") => false,
-        _ => !cpu_has_avx512(),
+/// Where the Winograd forms are used: nowhere, only in passes that record no graph (inference, frozen
+/// translations: the tile form, which keeps nothing for a backward pass), or also where a graph is
+/// recorded (the row form, which keeps twice its padded input for the backward pass where the plain
+/// convolution keeps it once).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Forms {
+    Off,
+    Frozen,
+    On,
+}
+
+/// The machine's rule: `XSTEREO_WINOGRAD=on`, `frozen` or `off`, or by default `on` on x86 CPUs without
+/// AVX-512 and `off` elsewhere. Measured both ways: on an AMD EPYC (Zen 1, AVX2) oneDNN's direct 3x3
+/// convolutions ran at the machine's GEMM peak and the forms took the paper preset's iteration to 0.80
+/// of PyTorch's; on an Intel Xeon with AVX-512 and AMX, oneDNN's own kernels are faster (256x192, paper
+/// widths: iteration 9.5 s against 10.3 s, inference 0.66 s against 0.85 s, peak memory 3.5 against
+/// 3.9 GB without the forms).
+pub fn forms() -> Forms {
+    static F: std::sync::OnceLock<Forms> = std::sync::OnceLock::new();
+    *F.get_or_init(|| match std::env::var("XSTEREO_WINOGRAD").as_deref() {
+        Ok("on") => Forms::On,
+        Ok("frozen") => Forms::Frozen,
+        Ok("off") => Forms::Off,
+        _ if cpu_has_avx512() => Forms::Off,
+        _ => Forms::On,
     })
 }
 
@@ -65,28 +79,39 @@ fn cpu_has_avx512() -> bool {
 
 /// Whether `conv3x3` takes a Winograd form for `xp` on this machine.
 pub fn used(xp: &Tensor) -> bool {
-    enabled() && suits(xp)
+    suits(xp)
+        && match forms() {
+            Forms::On => true,
+            Forms::Frozen => !xp.requires_grad(),
+            Forms::Off => false,
+        }
 }
 
-/// Valid 3x3 convolution of `xp` ([N, Ci, H+2, W+2]) by `w` ([Co, Ci, 3, 3]) plus the bias, in the
-/// fastest form for it on this machine (`conv3x3_when` with `enabled()`).
+/// A 3x3 convolution of the padded input `xp` with kernels `w` [Co, Ci, 3, 3] and bias `b`, stride 1:
+/// a Winograd form where this machine's rule (`forms`) and the input (`suits`) say it is the faster
+/// one, `conv2d` otherwise. The same function either way (tested).
 pub fn conv3x3(xp: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
-    conv3x3_when(xp, w, b, enabled())
+    conv3x3_with(xp, w, b, forms())
 }
 
-/// `conv3x3` with the machine rule given: with `winograd`, `tiles` where no graph is recorded and
-/// `rows` where one is, wherever a form `suits` the input; otherwise, and elsewhere, the plain
-/// convolution.
+/// `conv3x3` with the rule given as on (`winograd`) or off.
 pub fn conv3x3_when(xp: &Tensor, w: &Tensor, b: Option<&Tensor>, winograd: bool) -> Tensor {
-    if !winograd || !suits(xp) {
-        return xp.conv2d(w, b, [1, 1], [0, 0], [1, 1], 1);
+    conv3x3_with(xp, w, b, if winograd { Forms::On } else { Forms::Off })
+}
+
+/// `conv3x3` under rule `forms`: `tiles` where no graph is recorded and (`On`) `rows` where one is,
+/// wherever a form `suits` the input; otherwise, and elsewhere, the plain convolution.
+pub fn conv3x3_with(xp: &Tensor, w: &Tensor, b: Option<&Tensor>, forms: Forms) -> Tensor {
+    let plain = || xp.conv2d(w, b, [1, 1], [0, 0], [1, 1], 1);
+    if forms == Forms::Off || !suits(xp) {
+        return plain();
     }
     // G applied down the kernels' rows; the result needs a gradient exactly when a graph is recorded.
     let g_rows = kernel_rows(w);
-    if xp.requires_grad() || g_rows.requires_grad() {
-        rows(xp, &g_rows, b)
-    } else {
-        tiles(xp, &g_rows, b)
+    match (xp.requires_grad() || g_rows.requires_grad(), forms) {
+        (false, _) => tiles(xp, &g_rows, b),
+        (true, Forms::On) => rows(xp, &g_rows, b),
+        (true, _) => plain(),
     }
 }
 
