@@ -45,7 +45,7 @@ impl Adam {
     pub fn minimise(&mut self, loss: &Tensor) {
         let params: Vec<&Tensor> = self.params.iter().map(|(_, p)| p).collect();
         let grads = Tensor::run_backward(&[loss], &params, false, false);
-        self.step_owned(grads);
+        self.step(grads);
     }
 
     /// Parameter `i`'s slice of a flat vector, in the parameter's shape.
@@ -55,18 +55,12 @@ impl Adam {
     }
 
     /// One update of every parameter from its gradient, `grads` in the order of the parameters (an
-    /// undefined gradient, a parameter the loss does not reach, leaves that parameter alone).
-    pub fn step(&mut self, grads: &[Tensor]) {
-        self.step_owned(grads.iter().map(|g| g.shallow_clone()).collect());
-    }
-
-    /// `step`, owning the gradients so that their memory goes as soon as they are copied into one
-    /// flat vector. That vector then serves as the only work buffer: g, then g^2, then the
-    /// denominator, then the step, each in place. So the update holds one gradient-sized tensor
-    /// besides the moments (a straightforward form holds four or five at once: the gradients, their
-    /// flat copy, its square, the denominator and the step; 0.7 GB for the paper-width SMN), and
-    /// computes the same operations in the same order, so the same values to the bit.
-    fn step_owned(&mut self, grads: Vec<Tensor>) {
+    /// undefined gradient, a parameter the loss does not reach, leaves that parameter alone). It owns
+    /// the gradients so that their memory goes as soon as they are copied into one flat vector, which
+    /// `update_in` then uses as its only work buffer: the update holds one gradient-sized tensor
+    /// besides the moments, where the straightforward form held four or five at once (the gradients,
+    /// their flat copy, its square, the denominator and the step: 0.7 GB for the paper-width SMN).
+    pub fn step(&mut self, grads: Vec<Tensor>) {
         assert_eq!(grads.len(), self.params.len(), "one gradient per parameter");
         self.t += 1;
         let bc1 = 1.0 - self.beta1.powi(self.t as i32);
@@ -75,45 +69,41 @@ impl Adam {
         let bc2_sqrt = bc2.sqrt();
         tch::no_grad(|| {
             if grads.iter().any(|g| !g.defined()) {
-                // Some parameters have no gradient: update the others one by one.
+                // Some parameters have no gradient: update the others one by one, each in a copy of
+                // its gradient (autograd may hand back an expanded tensor, which cannot be written).
                 for (i, g) in grads.iter().enumerate() {
                     if g.defined() {
                         let (mut m, mut v) = (self.slice(&self.m, i), self.slice(&self.v, i));
-                        let update = self.moments_update(&mut m, &mut v, g, bc2_sqrt, step_size);
+                        let update = self.update_in(&mut m, &mut v, g.copy(), bc2_sqrt, step_size);
                         let _ = self.params[i].1.g_sub_(&update);
                     }
                 }
                 return;
             }
-            let mut g = Tensor::cat(&grads.iter().map(|g| g.reshape([-1])).collect::<Vec<_>>(), 0);
+            let g = Tensor::cat(&grads.iter().map(|g| g.reshape([-1])).collect::<Vec<_>>(), 0);
             drop(grads);
             let (mut m, mut v) = (self.m.shallow_clone(), self.v.shallow_clone());
-            let _ = m.lerp_(&g, 1.0 - self.beta1);
-            let _ = g.square_();
-            let _ = v.lerp_(&g, 1.0 - self.beta2);
-            let _ = v.sqrt_out(&g);
-            let _ = g.g_div_scalar_(bc2_sqrt);
-            let _ = g.g_add_scalar_(self.eps);
-            let _ = m.div_out(&g, &g);
-            let _ = g.g_mul_scalar_(step_size);
+            let update = self.update_in(&mut m, &mut v, g, bc2_sqrt, step_size);
             for i in 0..self.params.len() {
-                let u = self.slice(&g, i);
+                let u = self.slice(&update, i);
                 let _ = self.params[i].1.g_sub_(&u);
             }
         });
     }
 
     /// m <- b1 m + (1 - b1) g, v <- b2 v + (1 - b2) g^2, in place; returns the step
-    /// lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps).
-    fn moments_update(&self, m: &mut Tensor, v: &mut Tensor, g: &Tensor, bc2_sqrt: f64, step_size: f64) -> Tensor {
-        let _ = m.lerp_(g, 1.0 - self.beta1);
-        let _ = v.lerp_(&g.square(), 1.0 - self.beta2);
-        let mut denom = v.sqrt();
-        let _ = denom.g_div_scalar_(bc2_sqrt);
-        let _ = denom.g_add_scalar_(self.eps);
-        let mut update = &*m / denom;
-        let _ = update.g_mul_scalar_(step_size);
-        update
+    /// lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps), computed in `g`'s own memory (g, then g^2, then
+    /// the denominator, then the step), so it allocates nothing.
+    fn update_in(&self, m: &mut Tensor, v: &mut Tensor, mut g: Tensor, bc2_sqrt: f64, step_size: f64) -> Tensor {
+        let _ = m.lerp_(&g, 1.0 - self.beta1);
+        let _ = g.square_();
+        let _ = v.lerp_(&g, 1.0 - self.beta2);
+        let _ = v.sqrt_out(&g);
+        let _ = g.g_div_scalar_(bc2_sqrt);
+        let _ = g.g_add_scalar_(self.eps);
+        let _ = m.div_out(&g, &g);
+        let _ = g.g_mul_scalar_(step_size);
+        g
     }
 
     /// The moments as named tensors: `<name>.m.<param>` and `<name>.v.<param>`.

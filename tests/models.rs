@@ -255,8 +255,8 @@ fn grads(y: &Tensor, weight: &Tensor, inputs: &[&Tensor]) -> Vec<Tensor> {
 
 #[test]
 fn winograd_forms_compute_the_same_convolution_and_gradients() {
-    use xstereo::models::winograd::{conv3x3_when, kernel_rows, rows, tiles};
-    let conv3x3 = |xp: &Tensor, w: &Tensor, b: Option<&Tensor>| conv3x3_when(xp, w, b, true);
+    use xstereo::models::winograd::{conv3x3_with, kernel_rows, rows, tiles, Forms};
+    let conv3x3 = |xp: &Tensor, w: &Tensor, b: Option<&Tensor>| conv3x3_with(xp, w, b, Forms::On);
     let d = (Kind::Double, Device::Cpu);
     // Both forms against libtorch's convolution in double precision: forward and the gradients of the
     // input, the kernels and the bias, at batch 1 and 2, non-square, channels in != out.
@@ -302,7 +302,6 @@ fn winograd_forms_compute_the_same_convolution_and_gradients() {
     }
     // `XSTEREO_WINOGRAD=frozen`: the tile form where no graph is recorded, the plain convolution (bit for
     // bit, keeping what it keeps) where one is.
-    use xstereo::models::winograd::{conv3x3_with, Forms};
     let recorded = conv3x3_with(&xp, &wt, Some(&b), Forms::Frozen);
     assert!(recorded.requires_grad());
     assert_eq!(max_abs_diff(&recorded, &plain), 0.0);

@@ -94,11 +94,6 @@ pub fn conv3x3(xp: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
     conv3x3_with(xp, w, b, forms())
 }
 
-/// `conv3x3` with the rule given as on (`winograd`) or off.
-pub fn conv3x3_when(xp: &Tensor, w: &Tensor, b: Option<&Tensor>, winograd: bool) -> Tensor {
-    conv3x3_with(xp, w, b, if winograd { Forms::On } else { Forms::Off })
-}
-
 /// `conv3x3` under rule `forms`: `tiles` where no graph is recorded and (`On`) `rows` where one is,
 /// wherever a form `suits` the input; otherwise, and elsewhere, the plain convolution.
 pub fn conv3x3_with(xp: &Tensor, w: &Tensor, b: Option<&Tensor>, forms: Forms) -> Tensor {
