@@ -253,6 +253,26 @@ enum SimCmd {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Stereo pairs with real VIS/NIR appearance and exact ground truth from pixel-aligned RGB/NIR
+    /// pairs (<key>_rgb.*, <key>_nir.*): the real NIR is the right view, the RGB warped by a known
+    /// disparity field the left.
+    Aligned {
+        /// The folder of aligned pairs, e.g. ../shared/data/aligned_rgbnir/epfl_country.
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long, default_value = "128x128", value_parser = parse_size)]
+        size: (usize, usize),
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Pairs per aligned pair, each with its own field (more geometry from the same images).
+        #[arg(long, default_value_t = 1)]
+        fields: usize,
+        /// The right view's spectrum: nir (the real NIR) or vis (the real RGB: the same-spectrum control).
+        #[arg(long, value_enum, default_value = "nir")]
+        right: Spectrum,
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 /// The outputs stereo users feed disparity into (README "Using the output").
@@ -639,6 +659,10 @@ fn simulate_cmd(what: SimCmd) -> Result<()> {
             simulate::procedural(count, w, h, seed, right, &out, |_| b.inc(1))?;
             b.finish();
             println!("{count} procedural scenes ({w}x{h}, seed {seed}) written to {}", out.display());
+        }
+        SimCmd::Aligned { data, size: (w, h), seed, fields, right, out } => {
+            let n = simulate::aligned(&data, w, h, seed, fields, right, &out, |name| tracing::debug!("wrote {name}"))?;
+            println!("{n} pairs ({w}x{h}, seed {seed}) from {} written to {}", data.display(), out.display());
         }
     }
     Ok(())

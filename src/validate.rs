@@ -30,7 +30,7 @@ use crate::eval::{
     dense_metrics, eval_dense, eval_pitts, mean_dense, oracle_constant, untrained_constant, DenseMetrics,
 };
 use crate::infer;
-use crate::io::{read_image, Image};
+use crate::io::Image;
 use crate::losses;
 use crate::models::Networks;
 use anyhow::{bail, Context, Result};
@@ -92,34 +92,12 @@ pub fn image_scores(a: &Image, b: &Image) -> (f64, f64) {
 
 /// Reads up to `max` pixel-aligned pairs `<key>_rgb.*` / `<key>_nir.*` from `root`, resized to w x h.
 pub fn read_aligned(root: &Path, max: usize, w: usize, h: usize) -> Result<Vec<AlignedPair>> {
-    let mut keys: Vec<(String, std::path::PathBuf)> = std::fs::read_dir(root)
-        .with_context(|| format!("data.translation_root: cannot list {}", root.display()))?
-        .filter_map(|e| e.ok())
-        .filter_map(|e| {
-            let name = e.file_name().to_string_lossy().to_string();
-            let (stem, _) = name.rsplit_once('.')?;
-            stem.strip_suffix("_rgb").map(|k| (k.to_string(), e.path()))
-        })
+    let pairs = crate::data::aligned::read_pairs(root, max)
+        .context("data.translation_root")?
+        .into_iter()
+        .map(|(_, vis, nir)| AlignedPair { vis: vis.resize(w, h), nir: nir.resize(w, h) })
         .collect();
-    keys.sort();
-    let mut out = vec![];
-    for (key, rgb_path) in keys.into_iter().take(max) {
-        let ext = rgb_path.extension().map(|e| e.to_string_lossy().to_string()).unwrap_or_default();
-        let nir_path = root.join(format!("{key}_nir.{ext}"));
-        let vis = read_image(&rgb_path)?;
-        let nir = read_image(&nir_path).with_context(|| format!("the NIR image of aligned pair {key}"))?;
-        if (vis.w, vis.h) != (nir.w, nir.h) {
-            bail!("{} is {}x{} but {} is {}x{}", rgb_path.display(), vis.w, vis.h, nir_path.display(), nir.w, nir.h);
-        }
-        if vis.c != 3 {
-            bail!("{}: {} channels (expected colour)", rgb_path.display(), vis.c);
-        }
-        out.push(AlignedPair { vis: vis.resize(w, h), nir: nir.to_grey().resize(w, h) });
-    }
-    if out.is_empty() {
-        bail!("data.translation_root {}: no <key>_rgb.* / <key>_nir.* pairs", root.display());
-    }
-    Ok(out)
+    Ok(pairs)
 }
 
 /// (L1, SSIM) means of `f(vis)` against the NIR over (VIS, NIR) views.

@@ -45,6 +45,10 @@ fn config_errors_name_the_key_without_a_panic() {
         (&["bench", "--what", "speed"][..], "losses"),
         (&["eval", "--data", "/tmp", "--format", "kitti"][..], "aligned"),
         (&["simulate", "procedural", "--size", "12", "--out", "/tmp/xstereo-cli-never"][..], "WxH"),
+        (
+            &["simulate", "aligned", "--data", "/nonexistent-pairs", "--out", "/tmp/xstereo-cli-never"][..],
+            "/nonexistent-pairs",
+        ),
     ] {
         let o = xstereo(args);
         let e = String::from_utf8_lossy(&o.stderr);

@@ -7,6 +7,7 @@ use std::path::Path;
 use std::sync::atomic::AtomicUsize;
 use std::sync::Arc;
 use tch::{Kind, Tensor};
+use xstereo::config::Spectrum;
 use xstereo::data::folder::FolderSource;
 use xstereo::data::loader::{batch_indices, load_batch, Loader, LoaderOptions};
 use xstereo::data::nir::NirModel;
@@ -239,6 +240,107 @@ fn procedural_ground_truth_passes_the_warp_check() {
         let diff: f32 =
             grey.data.iter().zip(&v.left_nir.data).map(|(a, b)| (a - b).abs()).sum::<f32>() / grey.data.len() as f32;
         assert!(diff > 0.05, "scene {i}: NIR too close to grey VIS ({diff})");
+    }
+}
+
+/// Mean |rebuilt - left| over in-view pixels when `right` is warped by `disp` (sign -1: at x - d, the
+/// convention; +1: the flipped sign).
+fn warp_error(left: &Image, right: &Image, disp: &xstereo::io::Pfm, sign: f64) -> f64 {
+    let d = Tensor::from_slice(&disp.data).view([1, 1, disp.h as i64, disp.w as i64]);
+    let (rec, m) = warp(&right.to_tensor(), &d, sign);
+    xstereo::losses::masked_mean(&(rec - left.to_tensor()).abs(), &m).double_value(&[])
+}
+
+#[test]
+fn simulate_aligned_warps_the_vis_by_a_known_field_and_keeps_the_real_nir() {
+    // A textured aligned pair at 4x the output size: RGB stripes and blobs, an NIR that is not a
+    // per-pixel function of the RGB (its own pattern added).
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("pairs");
+    std::fs::create_dir_all(&root).unwrap();
+    let (w, h) = (256usize, 192usize);
+    let mut rgb = Image::new(3, h, w);
+    let mut nir = Image::new(1, h, w);
+    for y in 0..h {
+        for x in 0..w {
+            let (xf, yf) = (x as f32, y as f32);
+            let t = ((xf * 0.21).sin() * (yf * 0.13).cos() + (xf * 0.05 + yf * 0.07).sin()) * 0.25 + 0.5;
+            for c in 0..3 {
+                rgb.set(
+                    c,
+                    y,
+                    x,
+                    (t * (0.6 + 0.2 * c as f32) + 0.1 * ((xf + 7.0 * c as f32) * 0.37).sin()).clamp(0.0, 1.0),
+                );
+            }
+            nir.set(0, y, x, (1.0 - t * 0.7 + 0.2 * ((xf * 0.11 + yf * 0.17).cos())).clamp(0.0, 1.0));
+        }
+    }
+    write_png(&root.join("a_rgb.png"), &rgb).unwrap();
+    write_png(&root.join("a_nir.png"), &nir).unwrap();
+    // As stored (8-bit).
+    let (rgb, nir) = (read_image(&root.join("a_rgb.png")).unwrap(), read_image(&root.join("a_nir.png")).unwrap());
+    let (ow, oh) = (64usize, 48usize);
+    for right in [Spectrum::Nir, Spectrum::Vis] {
+        let out = dir.path().join(format!("{right:?}"));
+        let n = xstereo::simulate::aligned(&root, ow, oh, 3, 1, right, &out, |_| {}).unwrap();
+        assert_eq!(n, 1);
+        let s = out.join("pairs_a");
+        let (left, left_nir, r) = (
+            read_image(&s.join("left.png")).unwrap(),
+            read_image(&s.join("left_nir.png")).unwrap(),
+            read_image(&s.join("right.png")).unwrap(),
+        );
+        let disp = read_pfm(&s.join("disp.pfm")).unwrap();
+        assert_eq!((left.c, left.w, left.h, disp.w, disp.h), (3, ow, oh, ow, oh));
+        assert!(disp.data.iter().all(|d| d.is_finite() && *d >= 0.0 && *d <= 0.1 * ow as f32 + 1e-3));
+        assert!(disp.data.iter().any(|d| *d > 2.0), "the field has real disparities");
+        // The right view is the real image of its spectrum, only shrunk.
+        let want = if right == Spectrum::Nir { nir.resize(ow, oh) } else { rgb.resize(ow, oh) };
+        assert_eq!(r.c, want.c);
+        assert!(r.data.iter().zip(&want.data).all(|(a, b)| (a - b).abs() <= 0.5 / 255.0 + 1e-6));
+        // Warping the right view by the ground truth (at x - d) rebuilds the left view of its spectrum,
+        // far better than the flipped sign does.
+        let same = if right == Spectrum::Nir { &left_nir } else { &left };
+        let (e_true, e_flip) = (warp_error(same, &r, &disp, -1.0), warp_error(same, &r, &disp, 1.0));
+        assert!(e_true < 0.02 && e_true < 0.3 * e_flip, "{right:?}: {e_true} vs flipped {e_flip}");
+    }
+    // The same seed gives the same pair; another seed another field.
+    let a = read_pfm(&dir.path().join("Nir/pairs_a/disp.pfm")).unwrap();
+    let b = read_pfm(&dir.path().join("Vis/pairs_a/disp.pfm")).unwrap();
+    assert_eq!(a.data, b.data);
+    xstereo::simulate::aligned(&root, ow, oh, 4, 1, Spectrum::Nir, &dir.path().join("s4"), |_| {}).unwrap();
+    assert_ne!(read_pfm(&dir.path().join("s4/pairs_a/disp.pfm")).unwrap().data, a.data);
+    // More fields: one pair each, the first the single field's, the others their own.
+    let n = xstereo::simulate::aligned(&root, ow, oh, 3, 3, Spectrum::Nir, &dir.path().join("f3"), |_| {}).unwrap();
+    assert_eq!(n, 3);
+    let f: Vec<Vec<f32>> =
+        (0..3).map(|j| read_pfm(&dir.path().join(format!("f3/pairs_a_f{j:03}/disp.pfm"))).unwrap().data).collect();
+    assert_eq!(f[0], a.data);
+    assert!(f[1] != f[0] && f[2] != f[1] && f[2] != f[0]);
+    // Bad input names the file.
+    std::fs::remove_file(root.join("a_nir.png")).unwrap();
+    let e =
+        xstereo::simulate::aligned(&root, ow, oh, 3, 1, Spectrum::Nir, &dir.path().join("bad"), |_| {}).unwrap_err();
+    assert!(format!("{e:#}").contains("a_nir.png"), "{e:#}");
+}
+
+#[test]
+fn simulate_aligned_on_the_real_epfl_pairs_keeps_their_nir_real() {
+    let Some(root) = common::shared_data("aligned_rgbnir/epfl_country") else { return };
+    let pairs = xstereo::data::aligned::read_pairs(&root, 2).unwrap();
+    for (i, (key, rgb, nir)) in pairs.iter().enumerate() {
+        let v = xstereo::data::aligned::aligned_views(rgb, nir, 7, i as u64, 128, 128);
+        // In each spectrum the ground truth rebuilds the left view from the right one.
+        for (left, right, what) in [(&v.left_vis, &v.right_vis, "VIS"), (&v.left_nir, &v.right_nir, "NIR")] {
+            let (e_true, e_flip) = (warp_error(left, right, &v.disp, -1.0), warp_error(left, right, &v.disp, 1.0));
+            assert!(e_true < 0.5 * e_flip, "pair {key} {what}: {e_true} vs flipped {e_flip}");
+        }
+        // And the NIR is the camera's: far from the grey VIS.
+        let grey = v.left_vis.to_grey();
+        let diff: f32 =
+            grey.data.iter().zip(&v.left_nir.data).map(|(a, b)| (a - b).abs()).sum::<f32>() / grey.data.len() as f32;
+        assert!(diff > 0.05, "pair {key}: NIR too close to grey VIS ({diff})");
     }
 }
 

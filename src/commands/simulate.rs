@@ -1,11 +1,13 @@
 //! `xstereo simulate`: cross-spectral stereo data with exact ground truth, in the folder layout.
 //! `render` replaces the right view of any RGB stereo set with its NIR rendering under the cubic
-//! RGB->NIR model (geometry and ground truth untouched); `procedural` writes procedural scenes.
+//! RGB->NIR model (geometry and ground truth untouched); `procedural` writes procedural scenes;
+//! `aligned` makes stereo pairs with real NIR appearance from pixel-aligned RGB/NIR pairs
+//! (`data::aligned`).
 
 use crate::config::Spectrum;
 use crate::data::folder::FolderSource;
 use crate::data::nir::NirModel;
-use crate::data::{procedural, PairSource};
+use crate::data::{aligned, procedural, PairSource};
 use crate::io::{write_pfm, write_png};
 use anyhow::{Context, Result};
 use std::path::Path;
@@ -69,4 +71,48 @@ pub fn procedural(
         progress(&p.name);
     }
     Ok(())
+}
+
+/// Writes `fields` stereo pairs of `w` x `h` per pixel-aligned RGB/NIR pair under `root` into
+/// `out/<prefix><key>/` (`<prefix><key>_f<j>/` where `fields` > 1), each with its own known field: left
+/// VIS warped by it, the real right view in `right`, the left view's NIR under the same warp,
+/// `disp.pfm`. Returns the pair count.
+#[allow(clippy::too_many_arguments)]
+pub fn aligned(
+    root: &Path,
+    w: usize,
+    h: usize,
+    seed: u64,
+    fields: usize,
+    right: Spectrum,
+    out: &Path,
+    mut progress: impl FnMut(&str),
+) -> Result<usize> {
+    let pairs = aligned::list_pairs(root)?;
+    let prefix = root.file_name().map(|n| format!("{}_", n.to_string_lossy())).unwrap_or_default();
+    let fields = fields.max(1);
+    for (i, (key, rgb_path, nir_path)) in pairs.iter().enumerate() {
+        let (rgb, nir) = aligned::read_pair(key, rgb_path, nir_path)?;
+        for j in 0..fields {
+            let index = i * fields + j;
+            let v = aligned::aligned_views(&rgb, &nir, seed, index as u64, w, h);
+            let name = if fields > 1 { format!("{prefix}{key}_f{j:03}") } else { format!("{prefix}{key}") };
+            let dir = out.join(&name);
+            write_png(&dir.join("left.png"), &v.left_vis)?;
+            write_png(&dir.join("left_nir.png"), &v.left_nir)?;
+            write_png(&dir.join("right.png"), v.right(right))?;
+            write_pfm(&dir.join("disp.pfm"), &v.disp)?;
+            let meta = serde_json::json!({
+                "source": "xstereo simulate aligned",
+                "aligned_pair": key, "aligned_root": root.display().to_string(),
+                "seed": seed, "index": index, "width": w, "height": h,
+                "ground_truth": "dense, exact by construction (left view, pixels, d = x_left - x_right): the left view is the RGB image warped by it",
+                "left": "VIS (the real RGB image, warped)", "left_nir": "the real NIR image under the same warp (not an input)",
+                "right": match right { Spectrum::Nir => "the real NIR image (1 channel)", Spectrum::Vis => "the real RGB image (same-spectrum control)" },
+            });
+            std::fs::write(dir.join("meta.json"), serde_json::to_string_pretty(&meta)?)?;
+            progress(&name);
+        }
+    }
+    Ok(pairs.len() * fields)
 }

@@ -3,6 +3,7 @@
 //! channels, resize to the network size, optional random crop), the background loader, and the
 //! simulators that make cross-spectral data with exact ground truth.
 
+pub mod aligned;
 pub mod folder;
 pub mod loader;
 pub mod nir;

@@ -1,0 +1,171 @@
+#!/usr/bin/env bash
+# The protocol's models on stereo pairs whose NIR is real (README "Real NIR appearance"): the 52
+# pixel-aligned EPFL RGB/NIR pairs made into stereo pairs with exact ground truth by `xstereo simulate
+# aligned` (the real NIR image is the right view, the RGB image warped by a known disparity field the
+# left; seed 7, 128x128). Unlike `simulate render`'s cubic rendering, this NIR is not a per-pixel
+# function of the RGB, so no colour fit can represent it exactly: what a translator must learn here is
+# real. The pairs are split by their index i in key order, never by their scores: i % 5 == 0 test (11
+# pairs), i % 5 == 1 validation (11, with ground truth: they choose the checkpoint), the rest (30)
+# the unlabeled training pairs of the fine-tuning (images only; `train --init`, fresh optimisers).
+# Rows, all on the 11 test pairs: the two constants, StereoSGBM on VIS/NIR, on the left view's true NIR
+# (a perfect translator) and on VIS/VIS (same spectrum); Only SMN and the full method of PROTOCOL_OUT
+# zero-shot and fine-tuned, the full method twice: with its own config (the translator's steps 1, 2
+# and 4 on every k-th iteration, train.stn_every) and with them on every iteration (stn_every = 1, the
+# paper's; E61); StereoSGBM on each fine-tuned full method's fake NIR of the left view, and that fake
+# NIR's L1 and SSIM against the left view's true NIR (`eval --format aligned`); and the protocol's
+# same-spectrum control fine-tuned on the VIS/VIS training pairs. Every fine-tuning has 300 SMN steps.
+# Usage: scripts/real_nir.sh PROTOCOL_OUT OUT [extra settings of every fine-tuning, e.g.
+#        --set train.iterations=200]; PROTOCOL_OUT from scripts/protocol.sh. REAL_NIR_FIELDS=N makes
+#        N training pairs from each of the 30 training images, each with its own field (seed 8; the
+#        validation and test pairs stay as they are): more geometry, the same appearance (E62).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+proto="${1:?usage: scripts/real_nir.sh PROTOCOL_OUT OUT [--set ...]}"
+out="${2:?usage: scripts/real_nir.sh PROTOCOL_OUT OUT [--set ...]}"
+shift 2
+aligned="../shared/data/aligned_rgbnir/epfl_country"
+for f in "$proto/ablate/only_smn/best" "$proto/ablate/stnf_smn_aux/best" "$proto/same_spectrum/best" "$aligned"; do
+  [[ -e "$f" ]] || { echo "real_nir: $f is absent (run scripts/protocol.sh first; the aligned pairs are in ../shared/data)" >&2; exit 1; }
+done
+eval "$(scripts/libtorch.sh --env)"
+cargo build --release --quiet
+bin=target/release/xstereo
+mkdir -p "$out"
+for right in nir vis; do
+  all="$out/all_$right"
+  [[ -d "$all" ]] || "$bin" simulate aligned --data "$aligned" --size 128x128 --seed 7 --right "$right" --out "$all" >/dev/null
+  rm -rf "$out/$right"
+  i=0
+  for s in "$all"/*/; do
+    n=$(basename "$s")
+    case $((i % 5)) in
+      0) mkdir -p "$out/$right/test"; cp -r "$s" "$out/$right/test/" ;;
+      1) mkdir -p "$out/$right/val"; cp -r "$s" "$out/$right/val/" ;;
+      *) mkdir -p "$out/$right/train/$n"; cp "$s/left.png" "$s/right.png" "$out/$right/train/$n/" ;;
+    esac
+    i=$((i + 1))
+  done
+  fields="${REAL_NIR_FIELDS:-1}"
+  if [[ "$fields" -gt 1 ]]; then
+    rm -rf "$out/aligned_train" "$out/$right/train"; mkdir -p "$out/aligned_train"
+    i=0
+    for s in "$all"/*/; do
+      if (( i % 5 > 1 )); then
+        key=$(basename "$s"); key="${key#"$(basename "$aligned")_"}"
+        for f in "$aligned/${key}"_rgb.* "$aligned/${key}"_nir.*; do ln -s "$(realpath "$f")" "$out/aligned_train/"; done
+      fi
+      i=$((i + 1))
+    done
+    "$bin" simulate aligned --data "$out/aligned_train" --size 128x128 --seed 8 --fields "$fields" --right "$right" \
+      --out "$out/$right/train" >/dev/null
+    rm -f "$out/$right"/train/*/disp.pfm "$out/$right"/train/*/left_nir.png
+  fi
+done
+finetune() { # CHECKPOINT SPECTRUM RUN
+  if [[ -f "$3/config.toml" ]]; then "$bin" train --resume "$3" --quiet; else
+    "$bin" train --init "$1" --config "$1/config.toml" --set data.format=folder --set "data.root=$out/$2/train" \
+      --set data.val=folder --set "data.val_root=$out/$2/val" --set train.iterations=300 \
+      --set train.warmup_iterations=0 --set train.val_every=50 --set train.checkpoint_every=50 "${@:4}" \
+      --out "$3" --quiet
+  fi
+}
+for row in only_smn stnf_smn_aux; do
+  ckpt="$proto/ablate/$row/best"
+  "$bin" eval --checkpoint "$ckpt" --data "$out/nir/test" --json "$out/${row}_zero_shot.json" >/dev/null
+  finetune "$ckpt" nir "$out/$row" "$@"
+  "$bin" eval --checkpoint "$out/$row/best" --data "$out/nir/test" --json "$out/${row}_fine_tuned.json" >/dev/null
+done
+finetune "$proto/ablate/stnf_smn_aux/best" nir "$out/stnf_smn_aux_every1" --set train.stn_every=1 "$@"
+"$bin" eval --checkpoint "$out/stnf_smn_aux_every1/best" --data "$out/nir/test" \
+  --json "$out/stnf_smn_aux_every1_fine_tuned.json" >/dev/null
+"$bin" eval --checkpoint "$proto/same_spectrum/best" --data "$out/vis/test" --json "$out/same_spectrum_zero_shot.json" >/dev/null
+finetune "$proto/same_spectrum/best" vis "$out/same_spectrum" "$@"
+"$bin" eval --checkpoint "$out/same_spectrum/best" --data "$out/vis/test" --json "$out/same_spectrum_fine_tuned.json" >/dev/null
+# A same-spectrum matcher on the translation: StereoSGBM on each fine-tuned full method's fake NIR of the
+# left view against the real NIR; and on the left view's true NIR (a perfect translator). The test pairs
+# as aligned pairs (left VIS, its true NIR) score the fake NIR itself.
+rm -rf "$out/true_nir" "$out/aligned_test"
+for s in "$out"/nir/test/*/; do
+  n=$(basename "$s"); mkdir -p "$out/true_nir/$n" "$out/aligned_test"
+  cp "$s/left_nir.png" "$out/true_nir/$n/left.png"; cp "$s/right.png" "$s/disp.pfm" "$out/true_nir/$n/"
+  cp "$s/left.png" "$out/aligned_test/${n}_rgb.png"; cp "$s/left_nir.png" "$out/aligned_test/${n}_nir.png"
+done
+for row in stnf_smn_aux stnf_smn_aux_every1; do
+  fake="$out/fake_nir_$row"
+  rm -rf "$fake"
+  "$bin" infer --folder "$out/nir/test" --out-dir "$fake/raw" --checkpoint "$out/$row/best" --fake-nir fake_nir.png >/dev/null
+  for s in "$out"/nir/test/*/; do
+    n=$(basename "$s"); mkdir -p "$fake/pairs/$n"
+    cp "$fake/raw/$n.fake_nir.png" "$fake/pairs/$n/left.png"; cp "$s/right.png" "$s/disp.pfm" "$fake/pairs/$n/"
+  done
+  "$bin" eval --format aligned --checkpoint "$out/$row/best" --data "$out/aligned_test" --json "$out/translation_$row.json" >/dev/null
+done
+venv="${XSTEREO_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/xstereo}/sgbm-venv"
+if [[ ! -x "$venv/bin/python" ]] || ! "$venv/bin/python" -c 'import cv2' 2>/dev/null; then
+  python3 -m venv "$venv"
+  "$venv/bin/pip" install --quiet opencv-python-headless numpy
+fi
+"$venv/bin/python" scripts/sgbm.py "$out/nir/test" > "$out/sgbm_nir.json"
+"$venv/bin/python" scripts/sgbm.py "$out/true_nir" > "$out/sgbm_true_nir.json"
+"$venv/bin/python" scripts/sgbm.py "$out/vis/test" > "$out/sgbm_vis.json"
+for row in stnf_smn_aux stnf_smn_aux_every1; do
+  "$venv/bin/python" scripts/sgbm.py "$out/fake_nir_$row/pairs" > "$out/sgbm_fake_nir_$row.json"
+done
+eta=$(grep -m1 '^eta' "$proto/ablate/only_smn/best/config.toml" | sed 's/.*= *//')
+"$venv/bin/python" - "$out" "$eta" <<'PY'
+import json, sys
+from pathlib import Path
+import numpy as np
+sys.path.insert(0, "scripts")
+from sgbm import read_pfm
+out, eta = Path(sys.argv[1]), float(sys.argv[2])
+# The constants, with eval's definitions (src/eval.rs): the untrained network's eta * W, and each scene's
+# mean true disparity (an oracle: it reads the ground truth).
+def metrics(pred, gt):
+    v = np.isfinite(gt); e = np.abs(pred[v] - gt[v])
+    return {"rmse": float(np.sqrt((e**2).mean())), "epe": float(e.mean()), "bad2": float(100 * (e > 2).mean()),
+            "bad3": float(100 * (e > 3).mean())}
+def constant(f):
+    per = [metrics(np.full_like(g, f(g)), g) for g in (read_pfm(s / "disp.pfm") for s in sorted((out / "nir/test").iterdir()))]
+    return {k: float(np.mean([p[k] for p in per])) for k in ["rmse", "epe", "bad2", "bad3"]}
+untrained = constant(lambda g: eta * g.shape[1])
+ntrain = sum(1 for _ in (out / "nir/train").iterdir())
+oracle = constant(lambda g: g[np.isfinite(g)].mean())
+lines = ["| Method | right view | test EPE (px) | RMSE | bad-2 (%) | bad-3 (%) | matching |", "|---|---|---|---|---|---|---|"]
+def row(name, right, m, const=False):
+    ok = "-" if const else ("yes" if m["epe"] < oracle["epe"] else "no")
+    lines.append(f"| {name} | {right} | {m['epe']:.2f} | {m['rmse']:.2f} | {m['bad2']:.1f} | {m['bad3']:.1f} | {ok} |")
+row("constant: untrained network (eta W)", "NIR", untrained, True)
+row("constant: mean true disparity (oracle)", "NIR", oracle, True)
+row("StereoSGBM", "NIR", json.load(open(out / "sgbm_nir.json"))["mean"])
+names = {"only_smn": "Only SMN", "stnf_smn_aux": "STN(F) + SMN(aux), the full method"}
+for r in ["only_smn", "stnf_smn_aux"]:
+    for kind, label in [("zero_shot", "procedural protocol, zero-shot"), ("fine_tuned", f"+ fine-tuned on the {ntrain} unlabeled training pairs")]:
+        row(f"{names[r]}, {label}", "NIR", json.load(open(out / f"{r}_{kind}.json"))["mean"])
+import re
+k = re.search(r"stn_every\s*=\s*(\d+)", (out / "stnf_smn_aux" / "config.toml").read_text())
+k = k.group(1) if k else "1"
+row("STN(F) + SMN(aux), the full method, + fine-tuned with the translator's steps on every iteration", "NIR",
+    json.load(open(out / "stnf_smn_aux_every1_fine_tuned.json"))["mean"])
+for r, label in [("stnf_smn_aux", f"the full method's fake NIR (fine-tuned, translator on every {k}th)"),
+                 ("stnf_smn_aux_every1", "the full method's fake NIR (fine-tuned, translator on every iteration)")]:
+    row(f"StereoSGBM on {label} of the left view", "NIR", json.load(open(out / f"sgbm_fake_nir_{r}.json"))["mean"])
+row("StereoSGBM on the left view's true NIR (a perfect translator)", "NIR", json.load(open(out / "sgbm_true_nir.json"))["mean"])
+row("StereoSGBM", "VIS (same spectrum)", json.load(open(out / "sgbm_vis.json"))["mean"])
+for kind, label in [("zero_shot", "zero-shot"), ("fine_tuned", f"+ fine-tuned on the {ntrain} VIS/VIS training pairs")]:
+    row(f"Only SMN, same-spectrum control, {label}", "VIS (same spectrum)", json.load(open(out / f"same_spectrum_{kind}.json"))["mean"])
+lines += ["", "| Left view as NIR (test pairs) | L1 to the left view's true NIR | SSIM |", "|---|---|---|"]
+for r, label in [("stnf_smn_aux", f"fake NIR, full method fine-tuned (translator on every {k}th)"),
+                 ("stnf_smn_aux_every1", "fake NIR, full method fine-tuned (translator on every iteration)")]:
+    t = json.load(open(out / f"translation_{r}.json"))
+    lines.append(f"| {label} | {t[0]['l1']:.3f} | {t[0]['ssim']:.3f} |")
+for m in t[1:]:
+    lines.append(f"| {m['method']} | {m['l1']:.3f} | {m['ssim']:.3f} |")
+lines.append("")
+for r in ["only_smn", "stnf_smn_aux", "stnf_smn_aux_every1", "same_spectrum"]:
+    best = json.load(open(out / r / "best" / "val.json"))
+    lines.append(f"- {r}: best validation at step {best['step']} (validation EPE {best['val_epe']:.3f})")
+(out / "real_nir.md").write_text("\n".join(lines) + "\n")
+print("\n".join(lines))
+PY
+echo "table: $out/real_nir.md"
