@@ -92,12 +92,16 @@ pub fn image_scores(a: &Image, b: &Image) -> (f64, f64) {
 
 /// Reads up to `max` pixel-aligned pairs `<key>_rgb.*` / `<key>_nir.*` from `root`, resized to w x h.
 pub fn read_aligned(root: &Path, max: usize, w: usize, h: usize) -> Result<Vec<AlignedPair>> {
-    let pairs = crate::data::aligned::read_pairs(root, max)
+    // One pair at a time at full size: only the resized images are kept.
+    crate::data::aligned::list_pairs(root)
         .context("data.translation_root")?
         .into_iter()
-        .map(|(_, vis, nir)| AlignedPair { vis: vis.resize(w, h), nir: nir.resize(w, h) })
-        .collect();
-    Ok(pairs)
+        .take(max)
+        .map(|(key, rgb, nir)| {
+            let (vis, nir) = crate::data::aligned::read_pair(&key, &rgb, &nir)?;
+            Ok(AlignedPair { vis: vis.resize(w, h), nir: nir.resize(w, h) })
+        })
+        .collect()
 }
 
 /// (L1, SSIM) means of `f(vis)` against the NIR over (VIS, NIR) views.
