@@ -254,6 +254,19 @@ fn grads(y: &Tensor, weight: &Tensor, inputs: &[&Tensor]) -> Vec<Tensor> {
 }
 
 #[test]
+fn an_unknown_winograd_setting_is_named_and_the_default_taken() {
+    use xstereo::models::winograd::{forms_from, Forms};
+    assert_eq!(forms_from(Some("frozen"), true), (Forms::Frozen, None));
+    assert_eq!(forms_from(Some("on"), true), (Forms::On, None));
+    assert_eq!(forms_from(Some("off"), false), (Forms::Off, None));
+    assert_eq!(forms_from(None, true), (Forms::Off, None));
+    assert_eq!(forms_from(None, false), (Forms::On, None));
+    let (f, w) = forms_from(Some("yes"), false);
+    assert_eq!(f, Forms::On);
+    assert!(w.is_some_and(|w| w.contains("\"yes\"") && w.contains("frozen")));
+}
+
+#[test]
 fn winograd_forms_compute_the_same_convolution_and_gradients() {
     use xstereo::models::winograd::{conv3x3_with, kernel_rows, rows, tiles, Forms};
     let conv3x3 = |xp: &Tensor, w: &Tensor, b: Option<&Tensor>| conv3x3_with(xp, w, b, Forms::On);

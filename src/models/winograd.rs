@@ -58,13 +58,31 @@ pub enum Forms {
 /// 3.9 GB without the forms).
 pub fn forms() -> Forms {
     static F: std::sync::OnceLock<Forms> = std::sync::OnceLock::new();
-    *F.get_or_init(|| match std::env::var("XSTEREO_WINOGRAD").as_deref() {
-        Ok("on") => Forms::On,
-        Ok("frozen") => Forms::Frozen,
-        Ok("off") => Forms::Off,
-        _ if cpu_has_avx512() => Forms::Off,
-        _ => Forms::On,
+    *F.get_or_init(|| {
+        let (f, warning) = forms_from(std::env::var("XSTEREO_WINOGRAD").ok().as_deref(), cpu_has_avx512());
+        if let Some(w) = warning {
+            tracing::warn!("{w}");
+        }
+        f
     })
+}
+
+/// `forms`' rule as a pure function of the variable's value and the CPU: the forms, and a warning
+/// where the value is none of `on`, `frozen`, `off` (the machine's default is taken then).
+pub fn forms_from(value: Option<&str>, avx512: bool) -> (Forms, Option<String>) {
+    let default = if avx512 { Forms::Off } else { Forms::On };
+    match value {
+        Some("on") => (Forms::On, None),
+        Some("frozen") => (Forms::Frozen, None),
+        Some("off") => (Forms::Off, None),
+        None => (default, None),
+        Some(other) => (
+            default,
+            Some(format!(
+                "XSTEREO_WINOGRAD={other:?} is none of on, frozen, off: using this machine's default ({default:?})"
+            )),
+        ),
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
