@@ -43,12 +43,7 @@ if [[ -f "$ctrl/config.toml" ]]; then "$bin" train --resume "$ctrl" --quiet; els
     --set "data.root=$out/train_rgb" "${sets[@]}" --set loss.nir_fit=false --out "$ctrl" --quiet
 fi
 "$bin" eval --checkpoint "$ctrl/best" --data "$out/test_rgb" --json "$out/same_spectrum.json" >/dev/null
-# SGBM in a small virtual environment of its own (cached beside libtorch).
-venv="${XSTEREO_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/xstereo}/sgbm-venv"
-if [[ ! -x "$venv/bin/python" ]] || ! "$venv/bin/python" -c 'import cv2' 2>/dev/null; then
-  python3 -m venv "$venv"
-  "$venv/bin/pip" install --quiet opencv-python-headless numpy
-fi
+source scripts/sgbm_venv.sh
 "$venv/bin/python" scripts/sgbm.py "$out/test" > "$out/sgbm_rendered.json"
 "$venv/bin/python" scripts/sgbm.py "$out/test_rgb" > "$out/sgbm_rgb.json"
 "$venv/bin/python" - "$out" <<'PY'

@@ -10,7 +10,7 @@ two), at object boundaries, or on plain surfaces.
 Usage: scripts/error_regions.py SCENES PRED
   SCENES: folders <scene>/disp.pfm (e.g. `xstereo simulate procedural --out SCENES`)
   PRED:   <scene>.pfm per scene (e.g. `xstereo infer --folder SCENES --out-dir PRED`)
-Needs numpy and OpenCV, as scripts/sgbm.py, whose PFM reader it uses (the venv scripts/protocol.sh
+Needs numpy and OpenCV, as scripts/sgbm.py, whose PFM reader it uses (the venv scripts/sgbm_venv.sh
 makes: ~/.cache/xstereo/sgbm-venv/bin/python).
 """
 import os

@@ -32,11 +32,7 @@ else
     --set loss.nir_fit=false --out "$ctrl" --quiet
 fi
 "$bin" eval --checkpoint "$ctrl/best" --data "$out/test_vis" --json "$out/same_spectrum.json" >/dev/null
-venv="${XSTEREO_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/xstereo}/sgbm-venv"
-if [[ ! -x "$venv/bin/python" ]] || ! "$venv/bin/python" -c 'import cv2' 2>/dev/null; then
-  python3 -m venv "$venv"
-  "$venv/bin/pip" install --quiet opencv-python-headless numpy
-fi
+source scripts/sgbm_venv.sh
 # How well a same-spectrum matcher does on the translation: StereoSGBM on the full method's fake NIR of
 # the left view against the real NIR right view (if the translator is good, this approaches SGBM on
 # VIS/VIS; if not, it stays with SGBM on VIS/NIR).

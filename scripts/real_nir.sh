@@ -34,28 +34,26 @@ mkdir -p "$out"
 for right in nir vis; do
   all="$out/all_$right"
   [[ -d "$all" ]] || "$bin" simulate aligned --data "$aligned" --size 128x128 --seed 7 --right "$right" --out "$all" >/dev/null
-  rm -rf "$out/$right"
+  # The training pairs: images only; with REAL_NIR_FIELDS their aligned images, made into pairs below.
+  fields="${REAL_NIR_FIELDS:-1}"
+  rm -rf "$out/$right" "$out/aligned_train"
+  mkdir -p "$out/aligned_train"
   i=0
   for s in "$all"/*/; do
     n=$(basename "$s")
     case $((i % 5)) in
       0) mkdir -p "$out/$right/test"; cp -r "$s" "$out/$right/test/" ;;
       1) mkdir -p "$out/$right/val"; cp -r "$s" "$out/$right/val/" ;;
-      *) mkdir -p "$out/$right/train/$n"; cp "$s/left.png" "$s/right.png" "$out/$right/train/$n/" ;;
+      *) if (( fields > 1 )); then
+           key="${n#"$(basename "$aligned")_"}"
+           for f in "$aligned/${key}"_rgb.* "$aligned/${key}"_nir.*; do ln -s "$(realpath "$f")" "$out/aligned_train/"; done
+         else
+           mkdir -p "$out/$right/train/$n"; cp "$s/left.png" "$s/right.png" "$out/$right/train/$n/"
+         fi ;;
     esac
     i=$((i + 1))
   done
-  fields="${REAL_NIR_FIELDS:-1}"
-  if [[ "$fields" -gt 1 ]]; then
-    rm -rf "$out/aligned_train" "$out/$right/train"; mkdir -p "$out/aligned_train"
-    i=0
-    for s in "$all"/*/; do
-      if (( i % 5 > 1 )); then
-        key=$(basename "$s"); key="${key#"$(basename "$aligned")_"}"
-        for f in "$aligned/${key}"_rgb.* "$aligned/${key}"_nir.*; do ln -s "$(realpath "$f")" "$out/aligned_train/"; done
-      fi
-      i=$((i + 1))
-    done
+  if (( fields > 1 )); then
     "$bin" simulate aligned --data "$out/aligned_train" --size 128x128 --seed 8 --fields "$fields" --right "$right" \
       --out "$out/$right/train" >/dev/null
     rm -f "$out/$right"/train/*/disp.pfm "$out/$right"/train/*/left_nir.png
@@ -100,11 +98,7 @@ for row in stnf_smn_aux stnf_smn_aux_every1; do
   done
   "$bin" eval --format aligned --checkpoint "$out/$row/best" --data "$out/aligned_test" --json "$out/translation_$row.json" >/dev/null
 done
-venv="${XSTEREO_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/xstereo}/sgbm-venv"
-if [[ ! -x "$venv/bin/python" ]] || ! "$venv/bin/python" -c 'import cv2' 2>/dev/null; then
-  python3 -m venv "$venv"
-  "$venv/bin/pip" install --quiet opencv-python-headless numpy
-fi
+source scripts/sgbm_venv.sh
 "$venv/bin/python" scripts/sgbm.py "$out/nir/test" > "$out/sgbm_nir.json"
 "$venv/bin/python" scripts/sgbm.py "$out/true_nir" > "$out/sgbm_true_nir.json"
 "$venv/bin/python" scripts/sgbm.py "$out/vis/test" > "$out/sgbm_vis.json"
@@ -117,14 +111,10 @@ import json, sys
 from pathlib import Path
 import numpy as np
 sys.path.insert(0, "scripts")
-from sgbm import read_pfm
+from sgbm import metrics, read_pfm
 out, eta = Path(sys.argv[1]), float(sys.argv[2])
 # The constants, with eval's definitions (src/eval.rs): the untrained network's eta * W, and each scene's
 # mean true disparity (an oracle: it reads the ground truth).
-def metrics(pred, gt):
-    v = np.isfinite(gt); e = np.abs(pred[v] - gt[v])
-    return {"rmse": float(np.sqrt((e**2).mean())), "epe": float(e.mean()), "bad2": float(100 * (e > 2).mean()),
-            "bad3": float(100 * (e > 3).mean())}
 def constant(f):
     per = [metrics(np.full_like(g, f(g)), g) for g in (read_pfm(s / "disp.pfm") for s in sorted((out / "nir/test").iterdir()))]
     return {k: float(np.mean([p[k] for p in per])) for k in ["rmse", "epe", "bad2", "bad3"]}

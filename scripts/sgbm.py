@@ -41,6 +41,14 @@ def sgbm(left, right, max_disp):
     return d
 
 
+def metrics(d, gt):
+    """RMSE, EPE, bad-2 and bad-3 of the disparity d on the pixels where gt is finite."""
+    valid = np.isfinite(gt)
+    e = np.abs(d[valid] - gt[valid])
+    return {"rmse": float(np.sqrt((e**2).mean())), "epe": float(e.mean()),
+            "bad2": float(100 * (e > 2).mean()), "bad3": float(100 * (e > 3).mean())}
+
+
 def main(root):
     out = {}
     for s in sorted(Path(root).iterdir()):
@@ -49,11 +57,7 @@ def main(root):
         gt = read_pfm(s / "disp.pfm")
         l = cv2.imread(str(s / "left.png"), cv2.IMREAD_GRAYSCALE)
         r = cv2.imread(str(s / "right.png"), cv2.IMREAD_GRAYSCALE)
-        valid = np.isfinite(gt)
-        d = sgbm(l, r, gt[valid].max())
-        e = np.abs(d[valid] - gt[valid])
-        out[s.name] = {"rmse": float(np.sqrt((e**2).mean())), "epe": float(e.mean()),
-                       "bad2": float(100 * (e > 2).mean()), "bad3": float(100 * (e > 3).mean())}
+        out[s.name] = metrics(sgbm(l, r, gt[np.isfinite(gt)].max()), gt)
     keys = ["rmse", "epe", "bad2", "bad3"]
     out["mean"] = {k: float(np.mean([v[k] for n, v in out.items()])) for k in keys}
     print(json.dumps(out))

@@ -222,11 +222,7 @@ fn procedural_ground_truth_passes_the_warp_check() {
         // view far better than the flipped sign does.
         for (left, right, what) in [(&v.left_vis, &v.right_vis, "VIS"), (&v.left_nir, &v.right_nir, "NIR")] {
             let (l, r) = (left.to_tensor(), right.to_tensor());
-            let err = |sign: f64| {
-                let (rec, m) = warp(&r, &d, sign);
-                xstereo::losses::masked_mean(&(rec - &l).abs(), &m).double_value(&[])
-            };
-            let (e_true, e_flip) = (err(-1.0), err(1.0));
+            let (e_true, e_flip) = (warp_error(left, right, &v.disp, -1.0), warp_error(left, right, &v.disp, 1.0));
             assert!(e_true < 0.5 * e_flip, "scene {i} {what}: {e_true} vs flipped {e_flip}");
             // Apart from occlusions, the rebuilt view matches closely.
             let (rec, m) = warp(&r, &d, -1.0);

@@ -14,6 +14,7 @@
 //! edge column is repeated (those left pixels have no match, as at any stereo pair's left edge).
 //! A content edge does not follow a depth edge here: the depth is the field's, not the scene's.
 
+use super::procedural::{Plane, Region};
 use crate::config::Spectrum;
 use crate::io::{read_image, Image, Pfm};
 use crate::rng::Rng;
@@ -81,44 +82,17 @@ impl AlignedViews {
     }
 }
 
-struct Region {
-    ellipse: bool,
-    cx: f64,
-    cy: f64,
-    rx: f64,
-    ry: f64,
-    disp: f64,
-}
-
 /// The disparity field of pair `index` of `seed`, in output pixels of a `w` x `h` left view, as a
-/// function of output coordinates (pixel centres at integers).
+/// function of output coordinates (pixel centres at integers): the procedural scenes' plane and 2-5
+/// of their regions.
 pub fn field(seed: u64, index: u64, w: usize, h: usize) -> impl Fn(f64, f64) -> f64 {
     let mut rng = Rng::derive(seed, &[index, 0xA1_16ED]);
     let (wf, hf) = (w as f64, h as f64);
-    let far = rng.range_f(0.005, 0.02) * wf;
-    let near = far + rng.range_f(0.005, 0.03) * wf;
-    let d_max = 0.1 * wf;
-    let mut regions: Vec<Region> = (0..2 + rng.below(4))
-        .map(|_| Region {
-            ellipse: rng.uniform() < 0.4,
-            cx: rng.range_f(0.05, 0.95) * wf,
-            cy: rng.range_f(0.1, 0.95) * hf,
-            rx: rng.range_f(0.05, 0.2) * wf,
-            ry: rng.range_f(0.06, 0.25) * hf,
-            disp: rng.range_f(near + 1.0, d_max.max(near + 2.0)),
-        })
-        .collect();
+    let plane = Plane::random(&mut rng, wf, hf);
+    let mut regions: Vec<Region> = (0..2 + rng.below(4)).map(|_| Region::random(&mut rng, wf, hf, &plane)).collect();
     // The nearest region that covers a pixel is the one seen there.
     regions.sort_by(|a, b| b.disp.total_cmp(&a.disp));
-    move |x: f64, y: f64| {
-        for r in &regions {
-            let (u, v) = ((x - r.cx) / r.rx, (y - r.cy) / r.ry);
-            if (r.ellipse && u * u + v * v <= 1.0) || (!r.ellipse && u.abs() <= 1.0 && v.abs() <= 1.0) {
-                return r.disp;
-            }
-        }
-        far + (near - far) * (y / (hf - 1.0).max(1.0))
-    }
+    move |x: f64, y: f64| regions.iter().find(|r| r.covers(x, y)).map_or_else(|| plane.disp(y), |r| r.disp)
 }
 
 /// Samples every channel of `img` at (x, y) for fractional x (linear), integer y, the edge repeated.

@@ -40,19 +40,53 @@ struct Surface {
     stripes: Option<f64>,
 }
 
-#[derive(Debug, Clone)]
-struct Object {
-    surface: Surface,
+/// The background's disparity: a plane, far at the top and nearer at the bottom (like a ground plane),
+/// in pixels of a `w` x `h` left view. Shared with `aligned`'s fields.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Plane {
+    far: f64,
+    near: f64,
+    hf: f64,
+}
+
+impl Plane {
+    pub(crate) fn random(rng: &mut Rng, wf: f64, hf: f64) -> Self {
+        let far = rng.range_f(0.005, 0.02) * wf;
+        let near = far + rng.range_f(0.005, 0.03) * wf;
+        Plane { far, near, hf }
+    }
+
+    pub(crate) fn disp(&self, y: f64) -> f64 {
+        self.far + (self.near - self.far) * (y / (self.hf - 1.0).max(1.0))
+    }
+}
+
+/// A fronto-parallel rectangle or ellipse in front of the plane, up to a tenth of the width in
+/// disparity, in left-view coordinates. Shared with `aligned`'s fields.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Region {
     ellipse: bool,
     cx: f64,
     cy: f64,
     rx: f64,
     ry: f64,
-    disp: f64,
+    pub(crate) disp: f64,
 }
 
-impl Object {
-    fn covers(&self, x: f64, y: f64) -> bool {
+impl Region {
+    pub(crate) fn random(rng: &mut Rng, wf: f64, hf: f64, plane: &Plane) -> Self {
+        let d_max = 0.1 * wf;
+        Region {
+            ellipse: rng.uniform() < 0.4,
+            cx: rng.range_f(0.05, 0.95) * wf,
+            cy: rng.range_f(0.1, 0.95) * hf,
+            rx: rng.range_f(0.05, 0.2) * wf,
+            ry: rng.range_f(0.06, 0.25) * hf,
+            disp: rng.range_f(plane.near + 1.0, d_max.max(plane.near + 2.0)),
+        }
+    }
+
+    pub(crate) fn covers(&self, x: f64, y: f64) -> bool {
         let (u, v) = ((x - self.cx) / self.rx, (y - self.cy) / self.ry);
         if self.ellipse {
             u * u + v * v <= 1.0
@@ -60,6 +94,12 @@ impl Object {
             u.abs() <= 1.0 && v.abs() <= 1.0
         }
     }
+}
+
+#[derive(Debug, Clone)]
+struct Object {
+    surface: Surface,
+    region: Region,
 }
 
 fn hash(ix: i64, iy: i64, seed: u64) -> f64 {
@@ -171,24 +211,16 @@ pub fn scene_views(seed: u64, index: u64, w: usize, h: usize) -> SceneViews {
     let scale = w as f64 / 256.0;
     let (wf, hf) = (w as f64, h as f64);
     let bg = Surface::random(&mut rng, scale, true);
-    let bg_far = rng.range_f(0.005, 0.02) * wf;
-    let bg_near = bg_far + rng.range_f(0.005, 0.03) * wf;
-    let bg_disp = |y: f64| bg_far + (bg_near - bg_far) * (y / (hf - 1.0).max(1.0));
-    let d_max = 0.1 * wf;
+    let plane = Plane::random(&mut rng, wf, hf);
     let n_obj = 4 + rng.below(5);
     let mut objects: Vec<Object> = (0..n_obj)
-        .map(|_| Object {
-            surface: Surface::random(&mut rng, scale, false),
-            ellipse: rng.uniform() < 0.4,
-            cx: rng.range_f(0.05, 0.95) * wf,
-            cy: rng.range_f(0.1, 0.95) * hf,
-            rx: rng.range_f(0.05, 0.2) * wf,
-            ry: rng.range_f(0.06, 0.25) * hf,
-            disp: rng.range_f(bg_near + 1.0, d_max.max(bg_near + 2.0)),
+        .map(|_| {
+            let surface = Surface::random(&mut rng, scale, false);
+            Object { surface, region: Region::random(&mut rng, wf, hf, &plane) }
         })
         .collect();
     // Search from the nearest surface: the first one that covers a pixel is the visible one.
-    objects.sort_by(|a, b| b.disp.partial_cmp(&a.disp).unwrap());
+    objects.sort_by(|a, b| b.region.disp.total_cmp(&a.region.disp));
     let nir_gain = rng.range_f(0.8, 1.1);
     let nir_offset = rng.range_f(-0.03, 0.05);
     let noise_seed = rng.next_u64();
@@ -206,9 +238,9 @@ pub fn scene_views(seed: u64, index: u64, w: usize, h: usize) -> SceneViews {
             let xf = x as f64;
             let noise = |k: u64| (hash(x as i64, y as i64, noise_seed.wrapping_add(k)) - 0.5) * 0.02;
             // Left view: surface point (x, y), disparity of the front-most covering surface.
-            let (surf, d) = match objects.iter().find(|o| o.covers(xf, yf)) {
-                Some(o) => (&o.surface, o.disp),
-                None => (&bg, bg_disp(yf)),
+            let (surf, d) = match objects.iter().find(|o| o.region.covers(xf, yf)) {
+                Some(o) => (&o.surface, o.region.disp),
+                None => (&bg, plane.disp(yf)),
             };
             let (vis, n) = surf.shade(xf, yf, &nir);
             for (c, val) in vis.iter().enumerate() {
@@ -217,9 +249,9 @@ pub fn scene_views(seed: u64, index: u64, w: usize, h: usize) -> SceneViews {
             v.left_nir.set(0, y, x, (n * nir_gain + nir_offset + noise(3)).clamp(0.0, 1.0) as f32);
             v.disp.data[y * w + x] = d as f32;
             // Right view: pixel x_r sees the surface point x_r + d of the front-most surface there.
-            let (surf, xs) = match objects.iter().find(|o| o.covers(xf + o.disp, yf)) {
-                Some(o) => (&o.surface, xf + o.disp),
-                None => (&bg, xf + bg_disp(yf)),
+            let (surf, xs) = match objects.iter().find(|o| o.region.covers(xf + o.region.disp, yf)) {
+                Some(o) => (&o.surface, xf + o.region.disp),
+                None => (&bg, xf + plane.disp(yf)),
             };
             let (vis, n) = surf.shade(xs, yf, &nir);
             for (c, val) in vis.iter().enumerate() {
