@@ -1,12 +1,9 @@
 #!/usr/bin/env bash
-# The protocol's models on stereo pairs whose NIR is real (README "Real NIR appearance"): the 52
-# pixel-aligned EPFL RGB/NIR pairs made into stereo pairs with exact ground truth by `xstereo simulate
-# aligned` (the real NIR image is the right view, the RGB image warped by a known disparity field the
-# left; seed 7, 128x128). Unlike `simulate render`'s cubic rendering, this NIR is not a per-pixel
-# function of the RGB, so no colour fit can represent it exactly: what a translator must learn here is
-# real. The pairs are split by their index i in key order, never by their scores: i % 5 == 0 test (11
-# pairs), i % 5 == 1 validation (11, with ground truth: they choose the checkpoint), the rest (30)
-# the unlabeled training pairs of the fine-tuning (images only; `train --init`, fresh optimisers).
+# The protocol's models on stereo pairs whose NIR is real (README "Real NIR appearance"): the pairs of
+# scripts/real_nir_data.sh (the 52 pixel-aligned EPFL RGB/NIR pairs, the real NIR image the right view,
+# the RGB image warped by a known disparity field the left; 30 unlabeled training pairs, 11 validation
+# and 11 test pairs). Unlike `simulate render`'s cubic rendering, this NIR is not a per-pixel function of
+# the RGB, so no colour fit can represent it exactly: what a translator must learn here is real.
 # Rows, all on the 11 test pairs: the two constants, StereoSGBM on VIS/NIR, on the left view's true NIR
 # (a perfect translator) and on VIS/VIS (same spectrum); Only SMN and the full method of PROTOCOL_OUT
 # zero-shot and fine-tuned, the full method twice: with its own config (the translator's steps 1, 2
@@ -30,35 +27,8 @@ done
 eval "$(scripts/libtorch.sh --env)"
 cargo build --release --quiet
 bin=target/release/xstereo
-mkdir -p "$out"
-for right in nir vis; do
-  all="$out/all_$right"
-  [[ -d "$all" ]] || "$bin" simulate aligned --data "$aligned" --size 128x128 --seed 7 --right "$right" --out "$all" >/dev/null
-  # The training pairs: images only; with REAL_NIR_FIELDS their aligned images, made into pairs below.
-  fields="${REAL_NIR_FIELDS:-1}"
-  rm -rf "$out/$right" "$out/aligned_train"
-  mkdir -p "$out/aligned_train"
-  i=0
-  for s in "$all"/*/; do
-    n=$(basename "$s")
-    case $((i % 5)) in
-      0) mkdir -p "$out/$right/test"; cp -r "$s" "$out/$right/test/" ;;
-      1) mkdir -p "$out/$right/val"; cp -r "$s" "$out/$right/val/" ;;
-      *) if (( fields > 1 )); then
-           key="${n#"$(basename "$aligned")_"}"
-           for f in "$aligned/${key}"_rgb.* "$aligned/${key}"_nir.*; do ln -s "$(realpath "$f")" "$out/aligned_train/"; done
-         else
-           mkdir -p "$out/$right/train/$n"; cp "$s/left.png" "$s/right.png" "$out/$right/train/$n/"
-         fi ;;
-    esac
-    i=$((i + 1))
-  done
-  if (( fields > 1 )); then
-    "$bin" simulate aligned --data "$out/aligned_train" --size 128x128 --seed 8 --fields "$fields" --right "$right" \
-      --out "$out/$right/train" >/dev/null
-    rm -f "$out/$right"/train/*/disp.pfm "$out/$right"/train/*/left_nir.png
-  fi
-done
+source scripts/real_nir_data.sh
+real_nir_data "$bin" "$out" "${REAL_NIR_FIELDS:-1}"
 finetune() { # CHECKPOINT SPECTRUM RUN
   if [[ -f "$3/config.toml" ]]; then "$bin" train --resume "$3" --quiet; else
     "$bin" train --init "$1" --config "$1/config.toml" --set data.format=folder --set "data.root=$out/$2/train" \
@@ -105,22 +75,17 @@ source scripts/sgbm_venv.sh
 for row in stnf_smn_aux stnf_smn_aux_every1; do
   "$venv/bin/python" scripts/sgbm.py "$out/fake_nir_$row/pairs" > "$out/sgbm_fake_nir_$row.json"
 done
-eta=$(grep -m1 '^eta' "$proto/ablate/only_smn/best/config.toml" | sed 's/.*= *//')
-"$venv/bin/python" - "$out" "$eta" <<'PY'
+# The two constants every learned row must beat, through eval's own code (the untrained network's eta
+# of the width, and each pair's mean true disparity: an oracle, it reads the ground truth).
+for c in untrained oracle; do
+  "$bin" eval --constant "$c" --checkpoint "$proto/ablate/only_smn/best" --data "$out/nir/test" --json "$out/const_$c.json" >/dev/null
+done
+"$venv/bin/python" - "$out" <<'PY'
 import json, sys
 from pathlib import Path
-import numpy as np
-sys.path.insert(0, "scripts")
-from sgbm import metrics, read_pfm
-out, eta = Path(sys.argv[1]), float(sys.argv[2])
-# The constants, with eval's definitions (src/eval.rs): the untrained network's eta * W, and each scene's
-# mean true disparity (an oracle: it reads the ground truth).
-def constant(f):
-    per = [metrics(np.full_like(g, f(g)), g) for g in (read_pfm(s / "disp.pfm") for s in sorted((out / "nir/test").iterdir()))]
-    return {k: float(np.mean([p[k] for p in per])) for k in ["rmse", "epe", "bad2", "bad3"]}
-untrained = constant(lambda g: eta * g.shape[1])
+out = Path(sys.argv[1])
+untrained, oracle = (json.load(open(out / f"const_{c}.json"))["mean"] for c in ["untrained", "oracle"])
 ntrain = sum(1 for _ in (out / "nir/train").iterdir())
-oracle = constant(lambda g: g[np.isfinite(g)].mean())
 lines = ["| Method | right view | test EPE (px) | RMSE | bad-2 (%) | bad-3 (%) | matching |", "|---|---|---|---|---|---|---|"]
 def row(name, right, m, const=False):
     ok = "-" if const else ("yes" if m["epe"] < oracle["epe"] else "no")

@@ -163,6 +163,18 @@ struct EvalArgs {
     /// Write the results as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Score a constant instead of the checkpoint's networks (dense ground truth only), as `ablate`'s
+    /// reference rows: `untrained` (eta of the width everywhere, eta from the checkpoint's config) or
+    /// `oracle` (each pair's mean true disparity: it reads the ground truth; no checkpoint needed).
+    #[arg(long, value_enum, ignore_case = true)]
+    constant: Option<ConstantKind>,
+}
+
+/// The constants every learned row must beat (`eval --constant`).
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum ConstantKind {
+    Untrained,
+    Oracle,
 }
 
 #[derive(Args)]
@@ -591,6 +603,9 @@ fn write_json(path: &Path, value: &serde_json::Value) -> Result<()> {
 }
 
 fn eval_cmd(g: &Global, a: EvalArgs) -> Result<()> {
+    if let Some(kind) = a.constant {
+        return eval_constant(kind, &a);
+    }
     let model = infer::Model::load(&a.checkpoint, device_of(g)?)?;
     let root = &a.data;
     let value = match a.format {
@@ -623,6 +638,36 @@ fn eval_cmd(g: &Global, a: EvalArgs) -> Result<()> {
     };
     if let Some(j) = &a.json {
         write_json(j, &value)?;
+    }
+    Ok(())
+}
+
+/// `eval --constant`: a constant's dense scores through eval's own code, in the JSON of a model's.
+fn eval_constant(kind: ConstantKind, a: &EvalArgs) -> Result<()> {
+    if a.format != EvalFormat::Folder {
+        bail!("eval --constant scores dense ground truth: it needs --format folder");
+    }
+    let eta = match kind {
+        ConstantKind::Untrained => {
+            let ckpt = xstereo::checkpoint::resolve(&a.checkpoint)?;
+            Some(xstereo::checkpoint::read_config(&ckpt)?.model.eta)
+        }
+        ConstantKind::Oracle => None,
+    };
+    let src = eval::EvalSource::open(&a.data, DataFormat::Folder, None)?;
+    let r = src.run(
+        |p| match (eta, &p.disp) {
+            (Some(eta), _) => Ok(eval::untrained_constant(p.left.w, p.left.h, eta)),
+            (None, Some(gt)) => Ok(eval::oracle_constant(gt)),
+            (None, None) => bail!("{}: no ground truth for the oracle constant", p.name),
+        },
+        || {},
+    )?;
+    if let eval::Report::Dense(d) = &r {
+        println!("{}", eval::dense_markdown(d));
+    }
+    if let Some(j) = &a.json {
+        write_json(j, &serde_json::to_value(&r)?)?;
     }
     Ok(())
 }

@@ -224,3 +224,85 @@ fn infer_fails_clearly_on_bad_inputs_and_incomplete_checkpoints() {
     let e = infer(&[ls, ls, "-o", "/tmp/x.pfm", "--checkpoint", empty.to_str().unwrap()]);
     assert!(e.contains("neither a checkpoint folder"), "{e}");
 }
+
+/// EPE of the constant `c` against the finite pixels of `gt`, computed here by hand.
+fn constant_epe(gt: &Pfm, c: f64) -> f64 {
+    let finite: Vec<f64> = gt.data.iter().filter(|v| v.is_finite()).map(|&v| v as f64).collect();
+    finite.iter().map(|g| (c - g).abs()).sum::<f64>() / finite.len() as f64
+}
+
+#[test]
+fn eval_constant_scores_the_two_reference_constants_and_refuses_what_it_cannot() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("pairs");
+    let bin = env!("CARGO_BIN_EXE_xstereo");
+    let run = |args: &[&str]| std::process::Command::new(bin).args(args).output().unwrap();
+    let o = run(&[
+        "simulate",
+        "procedural",
+        "--count",
+        "2",
+        "--size",
+        "64x48",
+        "--seed",
+        "5",
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ckpt = tiny_run(dir.path(), tiny_with(&[]));
+    let eta = Model::load(&ckpt, Device::Cpu).unwrap().cfg.model.eta;
+    for (kind, value) in [("oracle", None), ("untrained", Some(eta * 64.0))] {
+        let json = dir.path().join(format!("{kind}.json"));
+        let o = run(&[
+            "eval",
+            "--constant",
+            kind,
+            "--checkpoint",
+            ckpt.to_str().unwrap(),
+            "--data",
+            data.to_str().unwrap(),
+            "--json",
+            json.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{kind}: {}", String::from_utf8_lossy(&o.stderr));
+        let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        let scenes = r["scenes"].as_array().unwrap();
+        assert_eq!(scenes.len(), 2);
+        for s in scenes {
+            let gt = read_pfm(&data.join(s[0].as_str().unwrap()).join("disp.pfm")).unwrap();
+            let finite: Vec<f64> = gt.data.iter().filter(|v| v.is_finite()).map(|&v| v as f64).collect();
+            let mean = finite.iter().sum::<f64>() / finite.len() as f64;
+            let c = value.unwrap_or(mean);
+            let epe = s[1]["epe"].as_f64().unwrap();
+            assert!((epe - constant_epe(&gt, c)).abs() < 1e-3, "{kind}: EPE {epe} against {}", constant_epe(&gt, c));
+        }
+    }
+    // The oracle needs no checkpoint; the untrained constant names the one it cannot read; a constant
+    // has no translation to score.
+    let o =
+        run(&["eval", "--constant", "oracle", "--checkpoint", "/nonexistent-ckpt", "--data", data.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for (args, want) in [
+        (
+            vec![
+                "eval",
+                "--constant",
+                "untrained",
+                "--checkpoint",
+                "/nonexistent-ckpt",
+                "--data",
+                data.to_str().unwrap(),
+            ],
+            "/nonexistent-ckpt",
+        ),
+        (
+            vec!["eval", "--constant", "oracle", "--format", "aligned", "--data", data.to_str().unwrap()],
+            "--format folder",
+        ),
+    ] {
+        let o = run(&args);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && e.contains(want) && !e.contains("panicked"), "{args:?}: {e}");
+    }
+}
