@@ -49,37 +49,10 @@ finetune "$proto/ablate/stnf_smn_aux/best" nir "$out/stnf_smn_aux_every1" --set 
 "$bin" eval --checkpoint "$proto/same_spectrum/best" --data "$out/vis/test" --json "$out/same_spectrum_zero_shot.json" >/dev/null
 finetune "$proto/same_spectrum/best" vis "$out/same_spectrum" "$@"
 "$bin" eval --checkpoint "$out/same_spectrum/best" --data "$out/vis/test" --json "$out/same_spectrum_fine_tuned.json" >/dev/null
-# A same-spectrum matcher on the translation: StereoSGBM on each fine-tuned full method's fake NIR of the
-# left view against the real NIR; and on the left view's true NIR (a perfect translator). The test pairs
-# as aligned pairs (left VIS, its true NIR) score the fake NIR itself.
-rm -rf "$out/true_nir" "$out/aligned_test"
-for s in "$out"/nir/test/*/; do
-  n=$(basename "$s"); mkdir -p "$out/true_nir/$n" "$out/aligned_test"
-  cp "$s/left_nir.png" "$out/true_nir/$n/left.png"; cp "$s/right.png" "$s/disp.pfm" "$out/true_nir/$n/"
-  cp "$s/left.png" "$out/aligned_test/${n}_rgb.png"; cp "$s/left_nir.png" "$out/aligned_test/${n}_nir.png"
-done
-for row in stnf_smn_aux stnf_smn_aux_every1; do
-  fake="$out/fake_nir_$row"
-  rm -rf "$fake"
-  "$bin" infer --folder "$out/nir/test" --out-dir "$fake/raw" --checkpoint "$out/$row/best" --fake-nir fake_nir.png >/dev/null
-  for s in "$out"/nir/test/*/; do
-    n=$(basename "$s"); mkdir -p "$fake/pairs/$n"
-    cp "$fake/raw/$n.fake_nir.png" "$fake/pairs/$n/left.png"; cp "$s/right.png" "$s/disp.pfm" "$fake/pairs/$n/"
-  done
-  "$bin" eval --format aligned --checkpoint "$out/$row/best" --data "$out/aligned_test" --json "$out/translation_$row.json" >/dev/null
-done
-source scripts/sgbm_venv.sh
-"$venv/bin/python" scripts/sgbm.py "$out/nir/test" > "$out/sgbm_nir.json"
-"$venv/bin/python" scripts/sgbm.py "$out/true_nir" > "$out/sgbm_true_nir.json"
-"$venv/bin/python" scripts/sgbm.py "$out/vis/test" > "$out/sgbm_vis.json"
-for row in stnf_smn_aux stnf_smn_aux_every1; do
-  "$venv/bin/python" scripts/sgbm.py "$out/fake_nir_$row/pairs" > "$out/sgbm_fake_nir_$row.json"
-done
-# The two constants every learned row must beat, through eval's own code (the untrained network's eta
-# of the width, and each pair's mean true disparity: an oracle, it reads the ground truth).
-for c in untrained oracle; do
-  "$bin" eval --constant "$c" --checkpoint "$proto/ablate/only_smn/best" --data "$out/nir/test" --json "$out/const_$c.json" >/dev/null
-done
+# The references (the constants, StereoSGBM on VIS/NIR, on the left view's true NIR and on VIS/VIS) and
+# a same-spectrum matcher on each fine-tuned full method's translation (real_nir_data.sh).
+real_nir_references "$bin" "$out" "$proto/ablate/only_smn/best"
+for row in stnf_smn_aux stnf_smn_aux_every1; do real_nir_fake_nir "$bin" "$out" "$row"; done
 "$venv/bin/python" - "$out" <<'PY'
 import json, sys
 from pathlib import Path

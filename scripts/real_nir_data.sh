@@ -40,3 +40,45 @@ real_nir_data() {
     fi
   done
 }
+
+# The references of a table on OUT's test pairs, as JSON under OUT: the two constants every learned
+# row must beat, through eval's own code (const_untrained.json: the untrained network's eta of the
+# width, eta from CKPT's config; const_oracle.json: each pair's mean true disparity, an oracle), and
+# StereoSGBM on VIS/NIR, on the left view's true NIR (a perfect translator) and on VIS/VIS
+# (sgbm_{nir,true_nir,vis}.json). Also leaves OUT/aligned_test (each test pair's left VIS and its
+# true NIR as an aligned pair), which real_nir_fake_nir scores the fake NIR on.
+# Usage: real_nir_references BIN OUT CKPT
+real_nir_references() {
+  local bin="$1" out="$2" ckpt="$3" s n c
+  rm -rf "$out/true_nir" "$out/aligned_test"
+  for s in "$out"/nir/test/*/; do
+    n=$(basename "$s"); mkdir -p "$out/true_nir/$n" "$out/aligned_test"
+    cp "$s/left_nir.png" "$out/true_nir/$n/left.png"; cp "$s/right.png" "$s/disp.pfm" "$out/true_nir/$n/"
+    cp "$s/left.png" "$out/aligned_test/${n}_rgb.png"; cp "$s/left_nir.png" "$out/aligned_test/${n}_nir.png"
+  done
+  for c in untrained oracle; do
+    "$bin" eval --constant "$c" --checkpoint "$ckpt" --data "$out/nir/test" --json "$out/const_$c.json" >/dev/null
+  done
+  source scripts/sgbm_venv.sh
+  "$venv/bin/python" scripts/sgbm.py "$out/nir/test" > "$out/sgbm_nir.json"
+  "$venv/bin/python" scripts/sgbm.py "$out/true_nir" > "$out/sgbm_true_nir.json"
+  "$venv/bin/python" scripts/sgbm.py "$out/vis/test" > "$out/sgbm_vis.json"
+}
+
+# A same-spectrum matcher on a translation: the fake NIR of the left view of OUT's test pairs by the
+# checkpoint OUT/ROW/best, StereoSGBM on it against the real NIR right view
+# (sgbm_fake_nir_ROW.json), and that fake NIR against the left view's true NIR (translation_ROW.json;
+# after real_nir_references, which writes OUT/aligned_test).
+# Usage: real_nir_fake_nir BIN OUT ROW
+real_nir_fake_nir() {
+  local bin="$1" out="$2" row="$3" fake="$2/fake_nir_$3" s n
+  rm -rf "$fake"
+  "$bin" infer --folder "$out/nir/test" --out-dir "$fake/raw" --checkpoint "$out/$row/best" --fake-nir fake_nir.png >/dev/null
+  for s in "$out"/nir/test/*/; do
+    n=$(basename "$s"); mkdir -p "$fake/pairs/$n"
+    cp "$fake/raw/$n.fake_nir.png" "$fake/pairs/$n/left.png"; cp "$s/right.png" "$s/disp.pfm" "$fake/pairs/$n/"
+  done
+  "$bin" eval --format aligned --checkpoint "$out/$row/best" --data "$out/aligned_test" --json "$out/translation_$row.json" >/dev/null
+  source scripts/sgbm_venv.sh
+  "$venv/bin/python" scripts/sgbm.py "$fake/pairs" > "$out/sgbm_fake_nir_$row.json"
+}

@@ -48,36 +48,10 @@ for row in $rows; do
   fi
   "$bin" eval --checkpoint "$run/best" --data "$out/$spectrum/test" --json "$out/$row.json" >/dev/null
 done
-# The two constants every learned row must beat, through eval's own code (the untrained network's eta
-# of the width, and each pair's mean true disparity: an oracle, it reads the ground truth).
-first=$(set -- $rows; echo "$1")
-for c in untrained oracle; do
-  "$bin" eval --constant "$c" --checkpoint "$out/$first/best" --data "$out/nir/test" --json "$out/const_$c.json" >/dev/null
-done
-# The translation of the full-method rows: StereoSGBM on the fake NIR of the left view against the real
-# NIR, and the fake NIR against the left view's true NIR (the test pairs as aligned pairs).
-rm -rf "$out/true_nir" "$out/aligned_test"
-for s in "$out"/nir/test/*/; do
-  n=$(basename "$s"); mkdir -p "$out/true_nir/$n" "$out/aligned_test"
-  cp "$s/left_nir.png" "$out/true_nir/$n/left.png"; cp "$s/right.png" "$s/disp.pfm" "$out/true_nir/$n/"
-  cp "$s/left.png" "$out/aligned_test/${n}_rgb.png"; cp "$s/left_nir.png" "$out/aligned_test/${n}_nir.png"
-done
-source scripts/sgbm_venv.sh
-for row in $rows; do
-  [[ "$row" == full* ]] || continue
-  fake="$out/fake_nir_$row"
-  rm -rf "$fake"
-  "$bin" infer --folder "$out/nir/test" --out-dir "$fake/raw" --checkpoint "$out/$row/best" --fake-nir fake_nir.png >/dev/null
-  for s in "$out"/nir/test/*/; do
-    n=$(basename "$s"); mkdir -p "$fake/pairs/$n"
-    cp "$fake/raw/$n.fake_nir.png" "$fake/pairs/$n/left.png"; cp "$s/right.png" "$s/disp.pfm" "$fake/pairs/$n/"
-  done
-  "$bin" eval --format aligned --checkpoint "$out/$row/best" --data "$out/aligned_test" --json "$out/translation_$row.json" >/dev/null
-  "$venv/bin/python" scripts/sgbm.py "$fake/pairs" > "$out/sgbm_fake_nir_$row.json"
-done
-"$venv/bin/python" scripts/sgbm.py "$out/nir/test" > "$out/sgbm_nir.json"
-"$venv/bin/python" scripts/sgbm.py "$out/true_nir" > "$out/sgbm_true_nir.json"
-"$venv/bin/python" scripts/sgbm.py "$out/vis/test" > "$out/sgbm_vis.json"
+# The references (the constants, StereoSGBM on VIS/NIR, on the left view's true NIR and on VIS/VIS) and
+# a same-spectrum matcher on each full-method row's translation (real_nir_data.sh).
+real_nir_references "$bin" "$out" "$out/$(set -- $rows; echo "$1")/best"
+for row in $rows; do [[ "$row" != full* ]] || real_nir_fake_nir "$bin" "$out" "$row"; done
 "$venv/bin/python" - "$out" $rows <<'PY'
 import json, sys
 from pathlib import Path
