@@ -5,7 +5,7 @@
 # and 11 test pairs). Unlike `simulate render`'s cubic rendering, this NIR is not a per-pixel function of
 # the RGB, so no colour fit can represent it exactly: what a translator must learn here is real.
 # Rows, all on the 11 test pairs: the two constants, StereoSGBM on VIS/NIR, on the left view's true NIR
-# (a perfect translator) and on VIS/VIS (same spectrum); Only SMN and the full method of PROTOCOL_OUT
+# (a perfect translator), on its NIR by the cubic model and on VIS/VIS (same spectrum); Only SMN and the full method of PROTOCOL_OUT
 # zero-shot and fine-tuned, the full method twice: with its own config (the translator's steps 1, 2
 # and 4 on every k-th iteration, train.stn_every) and with them on every iteration (stn_every = 1, the
 # paper's; E61); StereoSGBM on each fine-tuned full method's fake NIR of the left view, and that fake
@@ -49,8 +49,8 @@ finetune "$proto/ablate/stnf_smn_aux/best" nir "$out/stnf_smn_aux_every1" --set 
 "$bin" eval --checkpoint "$proto/same_spectrum/best" --data "$out/vis/test" --json "$out/same_spectrum_zero_shot.json" >/dev/null
 finetune "$proto/same_spectrum/best" vis "$out/same_spectrum" "$@"
 "$bin" eval --checkpoint "$out/same_spectrum/best" --data "$out/vis/test" --json "$out/same_spectrum_fine_tuned.json" >/dev/null
-# The references (the constants, StereoSGBM on VIS/NIR, on the left view's true NIR and on VIS/VIS) and
-# a same-spectrum matcher on each fine-tuned full method's translation (real_nir_data.sh).
+# The references (the constants, StereoSGBM on VIS/NIR, on the left view's true NIR, on its cubic NIR and
+# on VIS/VIS) and a same-spectrum matcher on each fine-tuned full method's translation (real_nir_data.sh).
 real_nir_references "$bin" "$out" "$proto/ablate/only_smn/best"
 for row in stnf_smn_aux stnf_smn_aux_every1; do real_nir_fake_nir "$bin" "$out" "$row"; done
 "$venv/bin/python" - "$out" <<'PY'
@@ -79,6 +79,7 @@ for r, label in [("stnf_smn_aux", f"the full method's fake NIR (fine-tuned, tran
                  ("stnf_smn_aux_every1", "the full method's fake NIR (fine-tuned, translator on every iteration)")]:
     row(f"StereoSGBM on {label} of the left view", "NIR", json.load(open(out / f"sgbm_fake_nir_{r}.json"))["mean"])
 row("StereoSGBM on the left view's true NIR (a perfect translator)", "NIR", json.load(open(out / "sgbm_true_nir.json"))["mean"])
+row("StereoSGBM on the left view's NIR by the cubic RGB->NIR model (supervised, per pixel)", "NIR", json.load(open(out / "sgbm_cubic_nir.json"))["mean"])
 row("StereoSGBM", "VIS (same spectrum)", json.load(open(out / "sgbm_vis.json"))["mean"])
 for kind, label in [("zero_shot", "zero-shot"), ("fine_tuned", f"+ fine-tuned on the {ntrain} VIS/VIS training pairs")]:
     row(f"Only SMN, same-spectrum control, {label}", "VIS (same spectrum)", json.load(open(out / f"same_spectrum_{kind}.json"))["mean"])

@@ -41,20 +41,41 @@ real_nir_data() {
   done
 }
 
+# The same training pairs with their true disparities kept (OUT/nir_truth/train), for the oracle-control
+# row that warps the auxiliary loss with the truth (loss.aux_disparity = "truth"); run after
+# real_nir_data BIN OUT FIELDS with the same FIELDS (> 1), whose OUT/aligned_train it reads.
+# Usage: real_nir_truth BIN OUT FIELDS
+real_nir_truth() {
+  local bin="$1" out="$2" fields="$3"
+  (( fields > 1 )) || { echo "real_nir_truth: needs FIELDS > 1" >&2; return 1; }
+  rm -rf "$out/nir_truth"
+  "$bin" simulate aligned --data "$out/aligned_train" --size 128x128 --seed 8 --fields "$fields" --right nir \
+    --out "$out/nir_truth/train" >/dev/null
+  rm -f "$out"/nir_truth/train/*/left_nir.png
+}
+
 # The references of a table on OUT's test pairs, as JSON under OUT: the two constants every learned
 # row must beat, through eval's own code (const_untrained.json: the untrained network's eta of the
 # width, eta from CKPT's config; const_oracle.json: each pair's mean true disparity, an oracle), and
-# StereoSGBM on VIS/NIR, on the left view's true NIR (a perfect translator) and on VIS/VIS
-# (sgbm_{nir,true_nir,vis}.json). Also leaves OUT/aligned_test (each test pair's left VIS and its
-# true NIR as an aligned pair), which real_nir_fake_nir scores the fake NIR on.
+# StereoSGBM on VIS/NIR, on the left view's true NIR (a perfect translator), on the left view's NIR by
+# the cubic RGB->NIR model (the supervised per-pixel translator, fitted on these images) and on
+# VIS/VIS (sgbm_{nir,true_nir,cubic_nir,vis}.json). Also leaves OUT/aligned_test (each test pair's left
+# VIS and its true NIR as an aligned pair), which real_nir_fake_nir scores the fake NIR on.
 # Usage: real_nir_references BIN OUT CKPT
 real_nir_references() {
   local bin="$1" out="$2" ckpt="$3" s n c
-  rm -rf "$out/true_nir" "$out/aligned_test"
+  rm -rf "$out/true_nir" "$out/aligned_test" "$out/cubic_nir"
   for s in "$out"/nir/test/*/; do
-    n=$(basename "$s"); mkdir -p "$out/true_nir/$n" "$out/aligned_test"
+    n=$(basename "$s"); mkdir -p "$out/true_nir/$n" "$out/aligned_test" "$out/cubic_nir/vis/$n" "$out/cubic_nir/pairs/$n"
     cp "$s/left_nir.png" "$out/true_nir/$n/left.png"; cp "$s/right.png" "$s/disp.pfm" "$out/true_nir/$n/"
     cp "$s/left.png" "$out/aligned_test/${n}_rgb.png"; cp "$s/left_nir.png" "$out/aligned_test/${n}_nir.png"
+    # `simulate render` renders a right view: give it the left VIS as the right view.
+    cp "$s/left.png" "$out/cubic_nir/vis/$n/left.png"; cp "$s/left.png" "$out/cubic_nir/vis/$n/right.png"
+  done
+  "$bin" simulate render --input "$out/cubic_nir/vis" --out "$out/cubic_nir/rendered" >/dev/null
+  for s in "$out"/nir/test/*/; do
+    n=$(basename "$s")
+    cp "$out/cubic_nir/rendered/$n/right.png" "$out/cubic_nir/pairs/$n/left.png"; cp "$s/right.png" "$s/disp.pfm" "$out/cubic_nir/pairs/$n/"
   done
   for c in untrained oracle; do
     "$bin" eval --constant "$c" --checkpoint "$ckpt" --data "$out/nir/test" --json "$out/const_$c.json" >/dev/null
@@ -62,6 +83,7 @@ real_nir_references() {
   source scripts/sgbm_venv.sh
   "$venv/bin/python" scripts/sgbm.py "$out/nir/test" > "$out/sgbm_nir.json"
   "$venv/bin/python" scripts/sgbm.py "$out/true_nir" > "$out/sgbm_true_nir.json"
+  "$venv/bin/python" scripts/sgbm.py "$out/cubic_nir/pairs" > "$out/sgbm_cubic_nir.json"
   "$venv/bin/python" scripts/sgbm.py "$out/vis/test" > "$out/sgbm_vis.json"
 }
 
