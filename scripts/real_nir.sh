@@ -5,10 +5,10 @@
 # and 11 test pairs). Unlike `simulate render`'s cubic rendering, this NIR is not a per-pixel function of
 # the RGB, so no colour fit can represent it exactly: what a translator must learn here is real.
 # Rows, all on the 11 test pairs: the two constants, StereoSGBM on VIS/NIR, on the left view's true NIR
-# (a perfect translator), on its NIR by the cubic model and on VIS/VIS (same spectrum); Only SMN and the full method of PROTOCOL_OUT
-# zero-shot and fine-tuned, the full method twice: with its own config (the translator's steps 1, 2
-# and 4 on every k-th iteration, train.stn_every) and with them on every iteration (stn_every = 1, the
-# paper's; E61); StereoSGBM on each fine-tuned full method's fake NIR of the left view, and that fake
+# (a perfect translator), on its NIR by the cubic model and on VIS/VIS (same spectrum); Only SMN and
+# the full method of PROTOCOL_OUT zero-shot and fine-tuned, the full method twice: with its own config
+# (the translator's steps 1, 2 and 4 on every k-th iteration, train.stn_every) and with them on every
+# iteration (stn_every = 1, the paper's; E61); StereoSGBM on each fine-tuned full method's fake NIR of the left view, and that fake
 # NIR's L1 and SSIM against the left view's true NIR (`eval --format aligned`); and the protocol's
 # same-spectrum control fine-tuned on the VIS/VIS training pairs. Every fine-tuning has 300 SMN steps.
 # Usage: scripts/real_nir.sh PROTOCOL_OUT OUT [extra settings of every fine-tuning, e.g.

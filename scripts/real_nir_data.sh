@@ -71,12 +71,10 @@ real_nir_references() {
     cp "$s/left.png" "$out/aligned_test/${n}_rgb.png"; cp "$s/left_nir.png" "$out/aligned_test/${n}_nir.png"
     # `simulate render` renders a right view: give it the left VIS as the right view.
     cp "$s/left.png" "$out/cubic_nir/vis/$n/left.png"; cp "$s/left.png" "$out/cubic_nir/vis/$n/right.png"
+    cp "$s/right.png" "$s/disp.pfm" "$out/cubic_nir/pairs/$n/"
   done
   "$bin" simulate render --input "$out/cubic_nir/vis" --out "$out/cubic_nir/rendered" >/dev/null
-  for s in "$out"/nir/test/*/; do
-    n=$(basename "$s")
-    cp "$out/cubic_nir/rendered/$n/right.png" "$out/cubic_nir/pairs/$n/left.png"; cp "$s/right.png" "$s/disp.pfm" "$out/cubic_nir/pairs/$n/"
-  done
+  for s in "$out"/cubic_nir/pairs/*/; do cp "$out/cubic_nir/rendered/$(basename "$s")/right.png" "$s/left.png"; done
   for c in untrained oracle; do
     "$bin" eval --constant "$c" --checkpoint "$ckpt" --data "$out/nir/test" --json "$out/const_$c.json" >/dev/null
   done

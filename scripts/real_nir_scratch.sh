@@ -36,26 +36,27 @@ bin=target/release/xstereo
 source scripts/real_nir_data.sh
 [[ -d "$out/nir/test" ]] || real_nir_data "$bin" "$out" "${REAL_NIR_FIELDS:-40}"
 rows="${REAL_NIR_ROWS:-only_smn only_smn_nofit full full_nofit control}"
+# The full method's settings, and the translator's adversarial, cycle and reconstruction terms off.
+full=(--overlay configs/ablations/stnf_smn_aux.toml --set train.stn_every=1)
+nogan=(--set loss.lambda_a=0 --set loss.lambda_c=0 --set loss.lambda_r=0)
 for row in $rows; do
   spectrum=nir train="$out/nir/train"
   case "$row" in
     only_smn) extra=(--overlay configs/ablations/only_smn.toml) ;;
     only_smn_nofit) extra=(--overlay configs/ablations/only_smn.toml --set loss.nir_fit=false) ;;
-    full) extra=(--overlay configs/ablations/stnf_smn_aux.toml --set train.stn_every=1) ;;
-    full_nofit) extra=(--overlay configs/ablations/stnf_smn_aux.toml --set train.stn_every=1 --set loss.nir_fit=false) ;;
-    full_wide) extra=(--overlay configs/ablations/stnf_smn_aux.toml --set train.stn_every=1 --set model.stn_width=0.25) ;;
-    full_nogan) extra=(--overlay configs/ablations/stnf_smn_aux.toml --set train.stn_every=1
-             --set loss.lambda_a=0 --set loss.lambda_c=0 --set loss.lambda_r=0) ;;
-    full_truth_sup) train="$out/nir_truth/train"
-      [[ -d "$train" ]] || real_nir_truth "$bin" "$out" "${REAL_NIR_FIELDS:-40}"
-      extra=(--overlay configs/ablations/stnf_smn_aux.toml --set train.stn_every=1 --set loss.aux_disparity=truth
-             --set loss.lambda_a=0 --set loss.lambda_c=0 --set loss.lambda_r=0) ;;
-    full_truth) train="$out/nir_truth/train"
-      [[ -d "$train" ]] || real_nir_truth "$bin" "$out" "${REAL_NIR_FIELDS:-40}"
-      extra=(--overlay configs/ablations/stnf_smn_aux.toml --set train.stn_every=1 --set loss.aux_disparity=truth) ;;
+    full) extra=("${full[@]}") ;;
+    full_nofit) extra=("${full[@]}" --set loss.nir_fit=false) ;;
+    full_wide) extra=("${full[@]}" --set model.stn_width=0.25) ;;
+    full_nogan) extra=("${full[@]}" "${nogan[@]}") ;;
+    full_truth) extra=("${full[@]}" --set loss.aux_disparity=truth) ;;
+    full_truth_sup) extra=("${full[@]}" --set loss.aux_disparity=truth "${nogan[@]}") ;;
     control) spectrum=vis train="$out/vis/train"; extra=(--overlay configs/ablations/only_smn.toml --set loss.nir_fit=false) ;;
     *) echo "real_nir_scratch: unknown row $row" >&2; exit 1 ;;
   esac
+  if [[ "$row" == full_truth* ]]; then
+    train="$out/nir_truth/train"
+    [[ -d "$train" ]] || real_nir_truth "$bin" "$out" "${REAL_NIR_FIELDS:-40}"
+  fi
   run="$out/$row"
   if [[ ! -f "$run/train_seconds" ]]; then # train_seconds: the row finished (its minutes, for the table)
     t0=$(date +%s)
