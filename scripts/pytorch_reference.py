@@ -5,8 +5,13 @@ The same networks (F-cycleGAN with 4+4 residual blocks, 70x70 PatchGAN, DispNetS
 and the same four steps, each on its own torch.optim.Adam, at a width multiplier. It prints one JSON
 line with the keys of `xstereo bench`. Written as the leanest plain eager code a PyTorch user would
 write for this iteration, so that a ratio against it means something:
-- one GAN forward (translations, cycles, reconstructions) serves steps 1 and 2; step 1 sees only
-  detached fakes, and step 2 freezes the discriminators (requires_grad off) instead of recording them;
+- one GAN forward serves steps 1 and 2; step 1 sees only detached fakes, and step 2 freezes the
+  discriminators (requires_grad off) instead of recording them;
+- step 2 in two directions (`--g-backward split`, the default, as xstereo): the translations are made
+  before step 1, and each direction's cycle, reconstruction and terms after it, differentiated on their
+  own (the two share no graph, so one direction's graph is freed before the other's is built; the
+  gradients add up in .grad). `joint` builds the whole GAN forward before step 1 and differentiates
+  L_G whole;
 - step 3 translates under torch.no_grad() (the SMN sees detached translations); step 4 either keeps
   that pass's graph (`--step4 keep`: the translations are then computed with a graph in step 3, the
   order xstereo uses) or recomputes the translations with a graph (`--step4 recompute`, the default:
@@ -298,6 +303,9 @@ def main():
     ap.add_argument("--device", default="cpu", help="cpu or cuda (timings synchronise the GPU)")
     ap.add_argument("--step4", choices=["keep", "recompute"], default="recompute",
                     help="step 4's translations: the graph of step 3's pass, or a new pass with a graph")
+    ap.add_argument("--g-backward", choices=["split", "joint"], default="split",
+                    help="step 2: each direction's terms differentiated on their own, one graph alive at a time "
+                         "(split, as xstereo), or L_G whole after the whole GAN forward (joint)")
     ap.add_argument("--precision", choices=["fp32", "bf16"], default="fp32")
     ap.add_argument("--upsample", choices=["transpose", "resize"], default="transpose", help="model.stn_upsample")
     ap.add_argument("--grey-nir", action="store_true", help="model.grey_nir: G_B outputs one channel, replicated")
@@ -351,8 +359,11 @@ def main():
         with cast:
             xa, xb = F(ai), F(bi)
             fb, fa = GB(xa, path(PB, ai)), GA(xb, path(PA, bi))
-            ca, cb = GA(F(fb), path(PA, fb)), GB(F(fa), path(PB, fa))
-            ra, rb = GA(xa), GB(xb)
+            # Each direction's cycle and reconstruction (A -> B -> A and A's, or B's).
+            rest_a = lambda: (GA(F(fb), path(PA, fb)), GA(xa))
+            rest_b = lambda: (GB(F(fa), path(PB, fa)), GB(xb))
+            if a.g_backward == "joint":
+                (ca, ra), (cb, rb) = rest_a(), rest_b()
         # Step 1
         opt_d.zero_grad(set_to_none=True)
         with cast:
@@ -367,14 +378,26 @@ def main():
         for p in disc:
             p.requires_grad_(False)
         opt_g.zero_grad(set_to_none=True)
-        with cast:
-            adv = ((DA(fa) - 1) ** 2).mean() + ((DB(fb) - 1) ** 2).mean()
-        lg = adv + 10 * ((ca - ai).abs().mean() + (cb - bi).abs().mean()) + 5 * ((ra - ai).abs().mean() + (rb - bi).abs().mean())
-        lg.backward()
+        term = lambda D, fake, cyc, rec, real: ((D(fake) - 1) ** 2).mean() + 10 * (cyc - real).abs().mean() + 5 * (rec - real).abs().mean()
+        if a.g_backward == "joint":
+            with cast:
+                lg = term(DB, fb, ca, ra, ai) + term(DA, fa, cb, rb, bi)
+            lg.backward()
+        else:
+            # The two directions share no graph: each one's terms are built and differentiated
+            # (its graph freed) before the other's, and the gradients add up in .grad.
+            for D, fake, rest, real in ((DB, fb, rest_a, ai), (DA, fa, rest_b, bi)):
+                with cast:
+                    cyc, rec = rest()
+                    lg = term(D, fake, cyc, rec, real)
+                lg.backward()
+                del cyc, rec, lg
         opt_g.step()
         for p in disc:
             p.requires_grad_(True)
-        del xa, xb, fb, fa, ca, cb, ra, rb, lg, adv
+        del xa, xb, fb, fa
+        if a.g_backward == "joint":
+            del ca, cb, ra, rb
         sync(); t1 = time.perf_counter(); s2 = t1 - tt; tt = t1
         # Step 3
         translate = lambda: (GB(F(A), path(PB, A)), GA(F(B), path(PA, B)))
@@ -437,7 +460,7 @@ def main():
         "infer_s": med(inf), "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "peak_gpu_mib": torch.cuda.max_memory_reserved() / 2**20 if dev.type == "cuda" else None,
         "size": f"{w}x{h}", "batch": a.batch, "threads": torch.get_num_threads(), "device": a.device, "iters": a.iters,
-        "step4": a.step4, "precision": a.precision, "upsample": a.upsample, "grey_nir": a.grey_nir,
+        "step4": a.step4, "g_backward": a.g_backward, "precision": a.precision, "upsample": a.upsample, "grey_nir": a.grey_nir,
         "colour_path": a.colour_path, "supervision": a.supervision, "nir_fit": a.nir_fit,
     }))
 

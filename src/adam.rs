@@ -43,9 +43,27 @@ impl Adam {
     /// the autograd engine (nothing accumulates in the parameters' `.grad`, so there is nothing to
     /// zero before the next step), then one update.
     pub fn minimise(&mut self, loss: &Tensor) {
+        let grads = self.gradients(loss, None);
+        self.step(grads);
+    }
+
+    /// The gradients of `loss` for this optimiser's parameters (its graph freed), added to `acc`'s
+    /// where given: a loss taken in parts, each part's graph freed by its own backward pass before the
+    /// next part is built, then one `step` on the sum.
+    pub fn gradients(&self, loss: &Tensor, acc: Option<Vec<Tensor>>) -> Vec<Tensor> {
         let params: Vec<&Tensor> = self.params.iter().map(|(_, p)| p).collect();
         let grads = Tensor::run_backward(&[loss], &params, false, false);
-        self.step(grads);
+        let Some(acc) = acc else { return grads };
+        tch::no_grad(|| {
+            acc.into_iter()
+                .zip(grads)
+                .map(|(a, g)| match (a.defined(), g.defined()) {
+                    (true, true) => a + g,
+                    (true, false) => a,
+                    _ => g,
+                })
+                .collect()
+        })
     }
 
     /// Parameter `i`'s slice of a flat vector, in the parameter's shape.

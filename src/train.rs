@@ -20,7 +20,7 @@ use crate::adam::Adam;
 use crate::checkpoint::{self, TrainState};
 use crate::config::{AuxDisparity, AuxTranslations, Config, LrSchedule, SmnInput, Supervision, Translator};
 use crate::losses::{self, SmnWeights};
-use crate::models::translator::GanOutputs;
+use crate::models::translator::{Dir, GanFakes};
 use crate::models::{Disparities, Networks};
 use crate::pool::ImagePool;
 use crate::rng::Rng;
@@ -43,11 +43,11 @@ pub struct StepReport {
     pub step_peak_mb: [f64; 4],
 }
 
-/// The STN's outputs for steps 1-2 and the (flipped) inputs they came from.
+/// The STN's translations for steps 1-2 and the (flipped) inputs they came from.
 pub struct GanPass {
     pub a_in: Tensor,
     pub b_in: Tensor,
-    pub out: GanOutputs,
+    pub fakes: GanFakes,
 }
 
 /// What step 3 leaves for step 4: the disparities and the STN's translations (with their graph when
@@ -311,14 +311,15 @@ impl Trainer {
         Ok(latest)
     }
 
-    /// The STN's forward pass for the GAN steps, on randomly flipped inputs (None without an STN).
+    /// The first half of the STN's forward pass for the GAN steps, the translations, on randomly
+    /// flipped inputs (None without an STN); step 2 builds the cycles.
     pub fn gan_forward(&mut self, a: &Tensor, b: &Tensor) -> Option<GanPass> {
         let stn = self.nets.stn()?;
         let p = self.cfg.train.flip_prob;
         let a_in = random_flip(a, p, &mut self.rng);
         let b_in = random_flip(b, p, &mut self.rng);
-        let out = stn.gan_forward(&a_in, &b_in);
-        Some(GanPass { a_in, b_in, out })
+        let fakes = stn.gan_fakes(&a_in, &b_in);
+        Some(GanPass { a_in, b_in, fakes })
     }
 
     /// Step 1: D_A, D_B on L_D, the fakes detached and drawn through the history pools.
@@ -327,8 +328,8 @@ impl Trainer {
             bail!("step 1 needs a translator and its discriminators")
         };
         let (d_a, d_b) = (&nets.d_a, &nets.d_b);
-        let pooled_a = t.pool_a.query(&pass.out.fake_a.detach(), &mut self.rng);
-        let pooled_b = t.pool_b.query(&pass.out.fake_b.detach(), &mut self.rng);
+        let pooled_a = t.pool_a.query(&pass.fakes.fake_a.detach(), &mut self.rng);
+        let pooled_b = t.pool_b.query(&pass.fakes.fake_b.detach(), &mut self.rng);
         // Real and fake through each discriminator in one batch (instance norm is per image).
         let n = pass.a_in.size()[0];
         let scores = |d: &crate::models::PatchGan, real: &Tensor, fake: &Tensor| {
@@ -343,27 +344,47 @@ impl Trainer {
         Ok(())
     }
 
-    /// Step 2: F, G_A, G_B on L_G = lambda_c L_cyc + lambda_r L_rec + lambda_a L_adv, D frozen.
+    /// Step 2: F, G_A, G_B on L_G = lambda_c L_cyc + lambda_r L_rec + lambda_a L_adv, D frozen. L_G
+    /// is a sum over the two directions, which share no graph: each direction's cycle is built, its
+    /// terms differentiated and its graph freed before the other's is built, and one update takes the
+    /// sum of the two gradients (the same gradient as L_G's, with half the GAN graph alive at once).
     pub fn step_translators(&mut self, pass: &GanPass, rep: &mut StepReport) -> Result<()> {
         let l = &self.cfg.loss;
         let (Some(nets), Some(t)) = (self.nets.gan.as_ref(), self.gan.as_mut()) else {
             bail!("step 2 needs a translator and its discriminators")
         };
-        let (d_a, d_b) = (&nets.d_a, &nets.d_b);
-        let out = &pass.out;
+        let stn = &nets.stn;
         self.nets.disc_vs.freeze();
-        let opt = &mut t.opt_g;
-        let adv = losses::lsgan_g(&d_a.forward(&out.fake_a)) + losses::lsgan_g(&d_b.forward(&out.fake_b));
-        let cyc = losses::l1(&out.cyc_a, &pass.a_in) + losses::l1(&out.cyc_b, &pass.b_in);
-        let mut loss = &adv * l.lambda_a + &cyc * l.lambda_c;
-        if let Some((rec_a, rec_b)) = &out.rec {
-            let rec = losses::l1(rec_a, &pass.a_in) + losses::l1(rec_b, &pass.b_in);
-            rep.losses.push(("g_rec", value(&rec)));
-            loss = &loss + rec * l.lambda_r;
+        let mut grads = None;
+        let mut sums: Vec<(&'static str, Tensor)> = vec![];
+        for dir in [Dir::A, Dir::B] {
+            // Direction A: fake NIR judged by D_B, the cycle A -> B -> A and A's reconstruction.
+            let (fake, d, real) = match dir {
+                Dir::A => (&pass.fakes.fake_b, &nets.d_b, &pass.a_in),
+                Dir::B => (&pass.fakes.fake_a, &nets.d_a, &pass.b_in),
+            };
+            let (cyc, rec) = stn.cycle(&pass.fakes, dir);
+            let adv = losses::lsgan_g(&d.forward(fake));
+            let cyc = losses::l1(&cyc, real);
+            let mut loss = &adv * l.lambda_a + &cyc * l.lambda_c;
+            let mut parts = vec![("g_adv", value(&adv)), ("g_cyc", value(&cyc))];
+            if let Some(rec) = rec {
+                let rec = losses::l1(&rec, real);
+                loss = &loss + &rec * l.lambda_r;
+                parts.push(("g_rec", value(&rec)));
+            }
+            parts.push(("g", value(&loss)));
+            grads = Some(t.opt_g.gradients(&loss, grads));
+            for (k, v) in parts {
+                match sums.iter_mut().find(|(name, _)| *name == k) {
+                    Some(slot) => slot.1 = &slot.1 + v,
+                    None => sums.push((k, v)),
+                }
+            }
         }
-        let r = descend(opt, &loss);
+        t.opt_g.step(grads.expect("two directions"));
         self.nets.disc_vs.unfreeze();
-        rep.losses.extend([("g_adv", value(&adv)), ("g_cyc", value(&cyc)), ("g", r)]);
+        rep.losses.extend(sums);
         Ok(())
     }
 

@@ -5,8 +5,10 @@
 mod common;
 use common::{max_abs_diff, tiny_run, tiny_with};
 use std::collections::HashMap;
+use tch::nn::Module;
 use tch::{nn, Device, Tensor};
 use xstereo::checkpoint;
+use xstereo::losses::{l1, lsgan_g};
 use xstereo::models::Networks;
 use xstereo::train::{StepReport, Trainer};
 
@@ -72,6 +74,37 @@ fn each_step_changes_only_the_weights_it_owns() {
     let names: Vec<&str> = rep.losses.iter().map(|l| l.0).collect();
     for n in ["d", "g", "g_adv", "g_cyc", "g_rec", "smn", "smn_ap", "smn_ds", "smn_lr", "aux"] {
         assert!(names.contains(&n), "loss {n} reported: {names:?}");
+    }
+}
+
+#[test]
+fn step_2_in_two_directions_takes_the_same_step_as_the_joint_generator_loss() {
+    // Step 2 differentiates each direction's terms on its own (freeing that graph) and updates once
+    // on the sum: the same update as one Adam step on L_G whole, to float rounding.
+    for translator in ["fcyclegan", "cyclegan"] {
+        let cfg = tiny_with(&[&format!("model.translator=\"{translator}\""), "model.stn_colour_path=true"]);
+        let (mut split, mut joint) = (Trainer::new(&cfg, Device::Cpu, 1), Trainer::new(&cfg, Device::Cpu, 1));
+        let (a, b) = batch();
+        let pass = split.gan_forward(&a, &b).unwrap();
+        let before = snapshot(&split.nets.stn_vs);
+        split.step_translators(&pass, &mut StepReport::default()).unwrap();
+
+        let g = joint.nets.gan.as_ref().unwrap();
+        let out = g.stn.gan_forward(&pass.a_in, &pass.b_in);
+        let l = &cfg.loss;
+        let adv = lsgan_g(&g.d_a.forward(&out.fake_a)) + lsgan_g(&g.d_b.forward(&out.fake_b));
+        let cyc = l1(&out.cyc_a, &pass.a_in) + l1(&out.cyc_b, &pass.b_in);
+        let mut loss = adv * l.lambda_a + cyc * l.lambda_c;
+        if let Some((ra, rb)) = &out.rec {
+            loss += (l1(ra, &pass.a_in) + l1(rb, &pass.b_in)) * l.lambda_r;
+        }
+        joint.gan.as_mut().unwrap().opt_g.minimise(&loss);
+
+        let (sv, jv) = (split.nets.stn_vs.variables(), joint.nets.stn_vs.variables());
+        let moved = sv.iter().map(|(k, v)| max_abs_diff(v, &before[k])).fold(0.0, f64::max);
+        let apart = sv.iter().map(|(k, v)| max_abs_diff(v, &jv[k])).fold(0.0, f64::max);
+        assert!(moved > 1e-4, "{translator}: step 2 moves the STN ({moved})");
+        assert!(apart < 1e-6, "{translator}: split and joint steps differ by {apart} (moved {moved})");
     }
 }
 

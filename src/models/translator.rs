@@ -167,6 +167,25 @@ enum Kind {
     Cycle { g_ab: (Encoder, Decoder), g_ba: (Encoder, Decoder) },
 }
 
+/// A direction of the cycle: `A` starts from the VIS view (A -> B -> A), `B` from the NIR view.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Dir {
+    A,
+    B,
+}
+
+/// The GAN step's translations with their graphs (images in [-1, 1]; `SpectralTranslator::gan_fakes`).
+pub struct GanFakes {
+    /// B -> A of the NIR view and A -> B of the VIS view, in fp32.
+    pub fake_a: Tensor,
+    pub fake_b: Tensor,
+    /// The same in the layers' compute kind, which the cycles translate back.
+    fake_a_c: Tensor,
+    fake_b_c: Tensor,
+    /// F-cycleGAN: F's encodings of the two views, which the reconstructions decode.
+    enc: Option<(Tensor, Tensor)>,
+}
+
 /// Everything the GAN step needs from one forward pass (images in [-1, 1]).
 pub struct GanOutputs {
     pub fake_a: Tensor,
@@ -278,39 +297,50 @@ impl SpectralTranslator {
         (fp32(&fake_b), fp32(&fake_a))
     }
 
-    /// The forward pass of the GAN step. F-cycleGAN shares F's encodings between translation and
-    /// reconstruction and batches the two spectra through F and each decoder.
-    pub fn gan_forward(&self, a: &Tensor, b: &Tensor) -> GanOutputs {
-        let (a, b) = (&self.input(a), &self.input(b));
-        let out = match &self.kind {
+    /// The first half of the GAN step's forward pass: both translations of the (flipped) inputs, with
+    /// their graphs. Step 1 needs only these; step 2 completes each direction from them (`cycle`), so
+    /// that one direction's graph is freed by its backward pass before the other's is built. F encodes
+    /// the two views in two passes (not one batched pass), so that the two directions share no graph.
+    pub fn gan_fakes(&self, a: &Tensor, b: &Tensor) -> GanFakes {
+        let (a, b) = (self.input(a), self.input(b));
+        let (fake_b, fake_a, enc) = match &self.kind {
             Kind::FCycle { f, g_a, g_b } => {
-                let n = a.size()[0];
-                let x = f.forward(&Tensor::cat(&[a, b], 0)); // [X_A; X_B]
-                let (x_a, x_b) = (x.narrow(0, 0, n), x.narrow(0, n, n));
-                let ga = g_a.logits(&Tensor::cat(&[&x_b, &x_a], 0)); // [fake A; rec A]
-                let gb = g_b.logits(&x); // [fake B; rec B]
-                let (fake_a, rec_a) = (self.translated(ga.narrow(0, 0, n), b, false), image(&ga.narrow(0, n, n)));
-                let (fake_b, rec_b) = (self.translated(gb.narrow(0, 0, n), a, true), image(&gb.narrow(0, n, n)));
-                let y = f.forward(&Tensor::cat(&[&fake_b, &fake_a], 0)); // [X_B fake; X_A fake]
-                let cyc_a = self.translated(g_a.logits(&y.narrow(0, 0, n)), &fake_b, false);
-                let cyc_b = self.translated(g_b.logits(&y.narrow(0, n, n)), &fake_a, true);
-                GanOutputs { fake_a, fake_b, cyc_a, cyc_b, rec: Some((rec_a, rec_b)) }
+                let (x_a, x_b) = (f.forward(&a), f.forward(&b));
+                let fake_b = self.translated(g_b.logits(&x_a), &a, true);
+                let fake_a = self.translated(g_a.logits(&x_b), &b, false);
+                (fake_b, fake_a, Some((x_a, x_b)))
             }
-            Kind::Cycle { .. } => {
-                let fake_b = self.b_of(a);
-                let fake_a = self.a_of(b);
-                let cyc_a = self.a_of(&fake_b);
-                let cyc_b = self.b_of(&fake_a);
-                GanOutputs { fake_a, fake_b, cyc_a, cyc_b, rec: None }
-            }
+            Kind::Cycle { .. } => (self.b_of(&a), self.a_of(&b), None),
         };
-        GanOutputs {
-            fake_a: fp32(&out.fake_a),
-            fake_b: fp32(&out.fake_b),
-            cyc_a: fp32(&out.cyc_a),
-            cyc_b: fp32(&out.cyc_b),
-            rec: out.rec.map(|(a, b)| (fp32(&a), fp32(&b))),
+        GanFakes { fake_a: fp32(&fake_a), fake_b: fp32(&fake_b), fake_a_c: fake_a, fake_b_c: fake_b, enc }
+    }
+
+    /// The second half of one direction of the GAN step: for `Dir::A` the cycle A -> B -> A of
+    /// `fakes.fake_b` and (F-cycleGAN) the reconstruction G_A(F(I_A)), for `Dir::B` the same the other
+    /// way. F-cycleGAN batches the cycle and the reconstruction through the decoder they share.
+    pub fn cycle(&self, fakes: &GanFakes, dir: Dir) -> (Tensor, Option<Tensor>) {
+        let (fake, to_b) = match dir {
+            Dir::A => (&fakes.fake_b_c, false),
+            Dir::B => (&fakes.fake_a_c, true),
+        };
+        match (&self.kind, &fakes.enc) {
+            (Kind::FCycle { f, g_a, g_b }, Some((x_a, x_b))) => {
+                let (g, x) = if to_b { (g_b, x_b) } else { (g_a, x_a) };
+                let n = fake.size()[0];
+                let l = g.logits(&Tensor::cat(&[&f.forward(fake), x], 0)); // [cycle; reconstruction]
+                let cyc = self.translated(l.narrow(0, 0, n), fake, to_b);
+                (fp32(&cyc), Some(fp32(&image(&l.narrow(0, n, n)))))
+            }
+            _ => (fp32(&if to_b { self.b_of(fake) } else { self.a_of(fake) }), None),
         }
+    }
+
+    /// The whole forward pass of the GAN step at once (both halves, both directions).
+    pub fn gan_forward(&self, a: &Tensor, b: &Tensor) -> GanOutputs {
+        let fakes = self.gan_fakes(a, b);
+        let (cyc_a, rec_a) = self.cycle(&fakes, Dir::A);
+        let (cyc_b, rec_b) = self.cycle(&fakes, Dir::B);
+        GanOutputs { fake_a: fakes.fake_a, fake_b: fakes.fake_b, cyc_a, cyc_b, rec: rec_a.zip(rec_b) }
     }
 }
 
