@@ -356,7 +356,7 @@ impl Trainer {
         let stn = &nets.stn;
         self.nets.disc_vs.freeze();
         let mut grads = None;
-        let mut sums: Vec<(&'static str, Tensor)> = vec![];
+        let mut terms: Vec<Vec<(&'static str, Tensor)>> = vec![];
         for dir in [Dir::A, Dir::B] {
             // Direction A: fake NIR judged by D_B, the cycle A -> B -> A and A's reconstruction.
             let (fake, d, real) = match dir {
@@ -375,16 +375,13 @@ impl Trainer {
             }
             parts.push(("g", value(&loss)));
             grads = Some(t.opt_g.gradients(&loss, grads));
-            for (k, v) in parts {
-                match sums.iter_mut().find(|(name, _)| *name == k) {
-                    Some(slot) => slot.1 = &slot.1 + v,
-                    None => sums.push((k, v)),
-                }
-            }
+            terms.push(parts);
         }
         t.opt_g.step(grads.expect("two directions"));
         self.nets.disc_vs.unfreeze();
-        rep.losses.extend(sums);
+        // Both directions report the same terms in the same order: each term is their sum.
+        let (a, b) = (terms.remove(0), terms.remove(0));
+        rep.losses.extend(a.into_iter().zip(b).map(|((k, x), (_, y))| (k, x + y)));
         Ok(())
     }
 

@@ -100,9 +100,8 @@ fn step_2_in_two_directions_takes_the_same_step_as_the_joint_generator_loss() {
         }
         joint.gan.as_mut().unwrap().opt_g.minimise(&loss);
 
-        let (sv, jv) = (split.nets.stn_vs.variables(), joint.nets.stn_vs.variables());
-        let moved = sv.iter().map(|(k, v)| max_abs_diff(v, &before[k])).fold(0.0, f64::max);
-        let apart = sv.iter().map(|(k, v)| max_abs_diff(v, &jv[k])).fold(0.0, f64::max);
+        let moved = changed(&split.nets.stn_vs, &before);
+        let apart = changed(&split.nets.stn_vs, &snapshot(&joint.nets.stn_vs));
         assert!(moved > 1e-4, "{translator}: step 2 moves the STN ({moved})");
         assert!(apart < 1e-6, "{translator}: split and joint steps differ by {apart} (moved {moved})");
     }
