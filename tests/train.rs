@@ -84,6 +84,10 @@ fn step_2_in_two_directions_takes_the_same_step_as_the_joint_generator_loss() {
     for translator in ["fcyclegan", "cyclegan"] {
         let cfg = tiny_with(&[&format!("model.translator=\"{translator}\""), "model.stn_colour_path=true"]);
         let (mut split, mut joint) = (Trainer::new(&cfg, Device::Cpu, 1), Trainer::new(&cfg, Device::Cpu, 1));
+        // The same starting weights in both (initialisation draws from libtorch's global generator,
+        // which tests running in parallel share, so two trainers of one seed may differ).
+        joint.nets.stn_vs.copy(&split.nets.stn_vs).unwrap();
+        joint.nets.disc_vs.copy(&split.nets.disc_vs).unwrap();
         let (a, b) = batch();
         let pass = split.gan_forward(&a, &b).unwrap();
         let before = snapshot(&split.nets.stn_vs);
