@@ -31,6 +31,13 @@ pub struct TrainState {
     pub rng_state: u64,
     /// Steps taken by each optimiser, by name.
     pub optim_steps: HashMap<String, u64>,
+    /// The factor on the SMN's learning rate (its schedule included), halved at each rollback from a
+    /// dead SMN (`train.dead_smn_rollbacks`); 1 in checkpoints from before rollbacks.
+    #[serde(default = "one")]
+    pub smn_lr_scale: f64,
+    /// Rollbacks from a dead SMN so far in this run.
+    #[serde(default)]
+    pub rollbacks: u32,
     pub xstereo_version: String,
     pub libtorch: String,
 }
@@ -39,6 +46,10 @@ pub struct TrainState {
 pub const BEST_DIR: &str = "best";
 pub const BEST_FILE: &str = "val.json";
 pub const METRICS_FILE: &str = "metrics.jsonl";
+
+fn one() -> f64 {
+    1.0
+}
 
 /// A run folder: every path in it, its checkpoints (newest, best) and their bookkeeping.
 #[derive(Debug, Clone)]

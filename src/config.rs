@@ -292,6 +292,11 @@ pub struct TrainConfig {
     /// SMN's step count is a multiple of it); the SMN's step 3 runs on every one. 1: all four steps
     /// every iteration, as the paper. Warm-up iterations always run steps 1-2.
     pub stn_every: u64,
+    /// A dead SMN (its finest disparities at the head's bounds on over 99 % of pixels, where the clamp
+    /// passes no gradient, so it cannot learn again) is rolled back: training goes back to the newest
+    /// checkpoint from before (the last log with under 10 % at the bounds) and goes on from there with
+    /// the SMN's learning rate halved, at most this many times in a run (0: only warn).
+    pub dead_smn_rollbacks: u32,
 }
 
 impl Default for TrainConfig {
@@ -319,6 +324,7 @@ impl Default for TrainConfig {
             precision: Precision::Fp32,
             aux_translations: AuxTranslations::Keep,
             stn_every: 1,
+            dead_smn_rollbacks: 3,
         }
     }
 }

@@ -1,7 +1,8 @@
 //! The training run around the four steps: run folders, the background loader, a progress bar with
 //! losses, rate and ETA, `metrics.jsonl`, sample grids (left VIS, fake NIR, right NIR, fake VIS,
-//! disparity, as the paper's Fig. 5), a loss-curve plot, periodic atomic checkpoints, resume, and a clean
-//! stop on Ctrl-C or SIGTERM (finish the step, write a checkpoint, exit).
+//! disparity, as the paper's Fig. 5), a loss-curve plot, periodic atomic checkpoints, resume, a rollback
+//! from a dead SMN (`train.dead_smn_rollbacks`), and a clean stop on Ctrl-C or SIGTERM (finish the step,
+//! write a checkpoint, exit).
 
 use crate::checkpoint::{self, RunDir};
 use crate::config::Config;
@@ -147,6 +148,9 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
     let t = &cfg.train;
     let mut msg: Vec<String> = vec![];
     let mut warned_dead = false;
+    // The last logged iteration at which the SMN was healthy (under 10 % of its disparities at the
+    // head's bounds): a rollback from a dead SMN goes to the newest checkpoint up to it.
+    let mut last_healthy = last_healthy_logged(&dir, trainer.step);
     while trainer.step < total {
         if opts.max_steps.is_some_and(|m| trainer.step - started >= m) {
             break;
@@ -181,17 +185,62 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
                 .map(|(k, v)| format!("{k} {v:.3}"))
                 .collect();
             bar.set_message(format!("{}{}{val_msg}", if warm { "warm-up " } else { "" }, msg.join(" ")));
-            let dead = losses.iter().any(|(k, v)| *k == "smn_clamped" && *v > 0.99);
-            if dead && !warned_dead {
-                warned_dead = true;
-                tracing::warn!(
-                    "step {done}: the SMN's disparities sit at the head's bounds on over 99 % of pixels, where the \
-                     clamp passes no gradient: it has stopped learning (the best checkpoint is kept)"
-                );
-            }
             let phase = if warm { "warmup" } else { "full" };
             let lrs = (t.lr, trainer.opt_s.lr);
             metrics.losses(done, step / per_epoch, phase, &losses, lrs, rep.step_s, loader.waited)?;
+            let clamped = losses.iter().find(|(k, _)| *k == "smn_clamped").map(|(_, v)| *v);
+            if clamped.is_some_and(|c| c < HEALTHY_CLAMPED) {
+                last_healthy = Some(done);
+            }
+            if clamped.is_some_and(|c| c > DEAD_CLAMPED) {
+                let target = (trainer.rollbacks < t.dead_smn_rollbacks)
+                    .then(|| last_healthy.and_then(|h| dir.checkpoints().into_iter().rev().find(|(s, _)| *s <= h)))
+                    .flatten();
+                if let Some((to, ckpt)) = target {
+                    let (n, scale) = (trainer.rollbacks + 1, trainer.smn_lr_scale * 0.5);
+                    trainer.restore(&ckpt)?;
+                    trainer.rollbacks = n;
+                    trainer.set_smn_lr_scale(scale);
+                    // The checkpoints after it hold the dying network; a resume must not take them.
+                    for (s, p) in dir.checkpoints() {
+                        if s > to {
+                            std::fs::remove_dir_all(&p).with_context(|| format!("cannot remove {}", p.display()))?;
+                        }
+                    }
+                    let rec = [
+                        ("from_step".to_string(), done as f64),
+                        ("smn_clamped".to_string(), clamped.unwrap()),
+                        ("smn_lr_scale".to_string(), scale),
+                    ];
+                    metrics.values(to, "rollback", &rec)?;
+                    tracing::warn!(
+                        "step {done}: the SMN's disparities sit at the head's bounds on over 99 % of pixels, where the \
+                         clamp passes no gradient: rolled back to step {to} ({}), the SMN's learning rate now x{scale} \
+                         (rollback {n} of at most {})",
+                        ckpt.display(),
+                        t.dead_smn_rollbacks
+                    );
+                    loader = Loader::new(
+                        src.clone(),
+                        Prepare::from_config(&cfg),
+                        LoaderOptions::from_config(&cfg, seed, trainer.step),
+                    );
+                    metrics.window_wait = loader.waited;
+                    last_ckpt = Some(ckpt);
+                    last_healthy = Some(to);
+                    bar.set_position(trainer.step);
+                    continue;
+                }
+                if !warned_dead {
+                    warned_dead = true;
+                    tracing::warn!(
+                        "step {done}: the SMN's disparities sit at the head's bounds on over 99 % of pixels, where \
+                         the clamp passes no gradient: it has stopped learning (the best checkpoint is kept; no \
+                         rollback left: train.dead_smn_rollbacks = {})",
+                        t.dead_smn_rollbacks
+                    );
+                }
+            }
         }
         if due(t.sample_every, done, total) {
             sample_grid(&trainer, &a, &b).and_then(|c| c.save(&dir.sample(done))).context("writing sample grid")?;
@@ -243,6 +292,29 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
     tracing::info!("checkpoint {}", ckpt.display());
     Ok(ckpt)
 }
+
+/// The last iteration up to `step` whose logged losses show a healthy SMN (`smn_clamped` under 10 %)
+/// in the run's `metrics.jsonl`, leaving out what a later rollback superseded: where a resumed run's
+/// rollback may go.
+fn last_healthy_logged(dir: &RunDir, step: u64) -> Option<u64> {
+    let text = std::fs::read_to_string(dir.metrics()).ok()?;
+    let mut healthy: Vec<u64> = vec![];
+    for v in text.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()) {
+        let Some(s) = v["step"].as_u64() else { continue };
+        if v["kind"] == "rollback" {
+            healthy.retain(|h| *h <= s);
+        } else if v["smn_clamped"].as_f64().is_some_and(|c| c < HEALTHY_CLAMPED) {
+            healthy.push(s);
+        }
+    }
+    healthy.into_iter().filter(|h| *h <= step).max()
+}
+
+/// The share of the SMN's finest disparities at the head's bounds above which it is dead (no gradient
+/// reaches it again), and under which it is healthy (in runs that learn the share's median is 1-5 %,
+/// single logs up to 26 %).
+const DEAD_CLAMPED: f64 = 0.99;
+const HEALTHY_CLAMPED: f64 = 0.1;
 
 /// Whether a cadence of `every` iterations (0: never) is due after `done` of `total`: the last
 /// iteration always is.
@@ -298,7 +370,7 @@ impl MetricsWriter {
         // The SMN's learning rate ("smn_lr" is its left-right consistency term).
         rec.insert("lr_smn".into(), lrs.1.into());
         rec.insert("sec_per_step".into(), serde_json::json!(self.window_t.elapsed().as_secs_f64() / n));
-        rec.insert("data_wait_s".into(), serde_json::json!((waited - self.window_wait).as_secs_f64() / n));
+        rec.insert("data_wait_s".into(), serde_json::json!(waited.saturating_sub(self.window_wait).as_secs_f64() / n));
         rec.insert("steps_s".into(), serde_json::json!(step_s));
         self.write(&serde_json::Value::Object(rec))?;
         (self.window_t, self.window_n, self.window_wait) = (Instant::now(), 0, waited);
@@ -413,6 +485,13 @@ pub fn plot_metrics(run: &Path) -> Result<PathBuf> {
             continue;
         }
         let step = v["step"].as_f64().unwrap_or(0.0);
+        if v["kind"] == "rollback" {
+            // Training went back to `step`: the points after it were superseded.
+            for s in series.values_mut() {
+                s.retain(|p| p.0 <= step);
+            }
+            continue;
+        }
         if v["phase"] == "warmup" {
             warmup_end = Some(warmup_end.unwrap_or(0.0f64).max(step));
         }

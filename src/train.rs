@@ -89,6 +89,11 @@ pub struct Trainer {
     /// The SMN steps of the budget (iterations after the warm-up), which `train.smn_lr_schedule`
     /// spans; set by the training loop (0: the schedule is off and `smn_lr` stays as it is).
     pub smn_steps: u64,
+    /// The factor on the SMN's learning rate (schedule included): halved at each rollback from a dead
+    /// SMN (`train.dead_smn_rollbacks`), kept in checkpoints.
+    pub smn_lr_scale: f64,
+    /// Rollbacks from a dead SMN so far.
+    pub rollbacks: u32,
 }
 
 /// A loss term as reported: detached, in fp32, still on the device.
@@ -175,6 +180,8 @@ impl Trainer {
             pending: vec![],
             truth: None,
             smn_steps: 0,
+            smn_lr_scale: 1.0,
+            rollbacks: 0,
         }
     }
 
@@ -187,8 +194,18 @@ impl Trainer {
         }
     }
 
+    /// The SMN's learning rate before the schedule, with the rollbacks' factor.
     fn base_smn_lr(&self) -> f64 {
-        Self::smn_lr_of(&self.cfg)
+        Self::smn_lr_of(&self.cfg) * self.smn_lr_scale
+    }
+
+    /// Sets the factor on the SMN's learning rate (the schedule applies it from the next SMN step; a
+    /// constant rate takes it now).
+    pub fn set_smn_lr_scale(&mut self, scale: f64) {
+        self.smn_lr_scale = scale;
+        if self.cfg.train.smn_lr_schedule != LrSchedule::Cosine || self.smn_steps == 0 {
+            self.opt_s.lr = self.base_smn_lr();
+        }
     }
 
     /// The optimisers this config has, in step order (d, g, s, aux).
@@ -492,6 +509,8 @@ impl Trainer {
             data_position: self.step,
             rng_state: self.rng.state,
             optim_steps: steps,
+            smn_lr_scale: self.smn_lr_scale,
+            rollbacks: self.rollbacks,
             xstereo_version: env!("CARGO_PKG_VERSION").to_string(),
             libtorch: crate::device::LIBTORCH_VERSION.to_string(),
         }
@@ -534,6 +553,8 @@ impl Trainer {
         }
         self.rng.state = state.rng_state;
         self.step = state.step;
+        self.rollbacks = state.rollbacks;
+        self.set_smn_lr_scale(state.smn_lr_scale);
         Ok(state)
     }
 }

@@ -141,6 +141,37 @@ fn sigterm_finishes_the_step_writes_a_checkpoint_and_resume_continues() {
 }
 
 #[test]
+fn sigterm_during_an_ablation_row_stops_without_scoring_the_unfinished_row() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, out) = (dir.path().join("pairs"), dir.path().join("ablate"));
+    xstereo::commands::simulate::procedural(2, 64, 48, 5, xstereo::config::Spectrum::Nir, &data, |_| {}).unwrap();
+    let cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny.toml");
+    let child = Command::new(env!("CARGO_BIN_EXE_xstereo"))
+        .args(["ablate", "--config", cfg, "--set", "train.iterations=100000", "--rows", "only_smn"])
+        .args(["--eval-data", data.to_str().unwrap(), "--out", out.to_str().unwrap(), "--quiet", "--device", "cpu"])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let metrics = out.join("only_smn/metrics.jsonl");
+    let t0 = std::time::Instant::now();
+    while std::fs::read_to_string(&metrics).map(|s| s.lines().count()).unwrap_or(0) < 3 {
+        assert!(t0.elapsed().as_secs() < 120, "training did not start");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let st = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    assert!(st.success());
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "an interrupted ablation is not a success: {err}");
+    assert!(err.contains("interrupted in row only_smn") && err.contains("again to resume"), "{err}");
+    assert!(
+        !out.join("only_smn/eval.json").exists() && !out.join("ablation.md").exists(),
+        "no score for a partial row"
+    );
+    assert!(!xstereo::checkpoint::list(&out.join("only_smn")).is_empty(), "its checkpoint is there to resume from");
+}
+
+#[test]
 fn bench_prints_one_json_line_with_its_figures() {
     let cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny.toml");
     let common =

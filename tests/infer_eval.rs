@@ -306,3 +306,40 @@ fn eval_constant_scores_the_two_reference_constants_and_refuses_what_it_cannot()
         assert!(!o.status.success() && e.contains(want) && !e.contains("panicked"), "{args:?}: {e}");
     }
 }
+
+#[test]
+fn ablate_with_other_rows_adds_to_the_table_of_the_same_folder() {
+    use xstereo::commands::ablate::{ablate, AblateOptions};
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("pairs");
+    xstereo::commands::simulate::procedural(2, 64, 48, 5, xstereo::config::Spectrum::Nir, &data, |_| {}).unwrap();
+    let repo = common::repo();
+    let opts = |rows: &[&str]| AblateOptions {
+        base: Some(repo.join("configs/tiny.toml")),
+        overlays_dir: repo.join("configs/ablations"),
+        sets: vec![],
+        rows: rows.iter().map(|r| r.to_string()).collect(),
+        eval_data: data.clone(),
+        eval_format: xstereo::config::DataFormat::Folder,
+        out: dir.path().join("ablate"),
+        device: Device::Cpu,
+        seed: 7,
+        quiet: true,
+    };
+    let names = |r: &[xstereo::commands::ablate::RowResult]| r.iter().map(|r| r.name.clone()).collect::<Vec<_>>();
+    let first = ablate(&opts(&["stn_smn"])).unwrap();
+    assert_eq!(names(&first), ["stn_smn", "const_untrained", "const_oracle"]);
+    // A second run with another row keeps the first (evaluated again, with the same scores), in the
+    // paper's order, in the returned rows and in the CSV.
+    let second = ablate(&opts(&["only_smn"])).unwrap();
+    assert_eq!(names(&second), ["only_smn", "stn_smn", "const_untrained", "const_oracle"]);
+    let scores = |r: &xstereo::commands::ablate::RowResult| {
+        r.values.iter().filter(|v| v.0 != "s/pair").cloned().collect::<Vec<_>>()
+    };
+    assert_eq!(scores(&first[0]), scores(&second[1]));
+    let csv = std::fs::read_to_string(dir.path().join("ablate/ablation.csv")).unwrap();
+    let csv_rows: Vec<&str> = csv.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(csv_rows, ["only_smn", "stn_smn", "const_untrained", "const_oracle"]);
+    // A row name that matches nothing is refused.
+    assert!(ablate(&opts(&["no_such_row"])).is_err());
+}

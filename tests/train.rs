@@ -1,6 +1,6 @@
 //! Training: each of the four steps changes only the weights it owns, warm-up leaves the SMN alone,
-//! the SMN learns a known disparity, resume reproduces an uninterrupted run, and checkpoints are
-//! atomic and refuse another architecture by tensor name.
+//! the SMN learns a known disparity, resume reproduces an uninterrupted run, checkpoints are atomic and
+//! refuse another architecture by tensor name, and a dead SMN is rolled back.
 
 mod common;
 use common::{max_abs_diff, tiny_run, tiny_with};
@@ -407,4 +407,74 @@ fn the_cosine_schedule_lowers_the_smn_rate_by_its_formula_and_leaves_the_gan_rat
     }
     assert!(cosine[0] > cosine[1] && cosine[1] > cosine[2], "{cosine:?}");
     assert_eq!(rates(&["train.smn_lr=4e-4"]), vec![base; 3], "the constant schedule keeps smn_lr");
+}
+
+#[test]
+fn a_dead_smn_is_rolled_back_to_its_last_healthy_checkpoint_with_half_the_learning_rate() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let cfg = tiny_with(&[
+        "train.iterations=8",
+        "train.warmup_iterations=0",
+        "train.checkpoint_every=2",
+        "train.keep_checkpoints=3",
+        "train.log_every=1",
+    ]);
+    let opts = |resume: bool, max_steps: Option<u64>| xstereo::run::TrainOptions {
+        cfg: cfg.clone(),
+        run_dir: run.clone(),
+        resume,
+        overwrite: false,
+        device: Device::Cpu,
+        seed: 7,
+        quiet: true,
+        max_steps,
+        init: None,
+    };
+    let records = || -> Vec<serde_json::Value> {
+        std::fs::read_to_string(run.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    xstereo::run::train(opts(false, Some(4))).unwrap();
+    assert_eq!(records().iter().filter(|r| r.get("smn_clamped").is_some()).count(), 4);
+    // The SMN dies between the checkpoints of steps 2 and 4: the step-4 checkpoint holds a dead head.
+    let step4 = checkpoint::step_dir(&run, 4);
+    let mut t = Trainer::new(&cfg, Device::Cpu, 7);
+    t.restore(&step4).unwrap();
+    kill_the_head(&t.nets);
+    t.save(&run, 0).unwrap();
+    // The log of such a run (a fresh tiny head has about half its disparities at the bounds, so its
+    // own shares are rewritten): healthy at steps 1-2, dying at 3-4 (neither healthy nor dead yet).
+    let dying: Vec<String> = records()
+        .into_iter()
+        .map(|mut r| {
+            if r.get("smn_clamped").is_some() {
+                r["smn_clamped"] = serde_json::json!(if r["step"].as_u64().unwrap() <= 2 { 0.02 } else { 0.5 });
+            }
+            r.to_string()
+        })
+        .collect();
+    std::fs::write(run.join("metrics.jsonl"), dying.join("\n") + "\n").unwrap();
+    // Resumed, the first iteration finds the SMN dead and goes back to step 2 with half the rate.
+    xstereo::run::train(opts(true, None)).unwrap();
+    let all = records();
+    let rollbacks: Vec<&serde_json::Value> = all.iter().filter(|r| r["kind"] == "rollback").collect();
+    assert_eq!(rollbacks.len(), 1, "{all:?}");
+    assert_eq!(rollbacks[0]["step"], 2);
+    assert_eq!(rollbacks[0]["from_step"], 5.0);
+    assert_eq!(rollbacks[0]["smn_lr_scale"], 0.5);
+    let state = checkpoint::read_state(&checkpoint::step_dir(&run, 8)).unwrap();
+    assert_eq!((state.step, state.rollbacks, state.smn_lr_scale), (8, 1, 0.5));
+    // From the rollback on: the SMN alive again, at half the config's learning rate.
+    let after: Vec<&serde_json::Value> =
+        all.iter().skip_while(|r| r["kind"] != "rollback").skip(1).filter(|r| r.get("smn_clamped").is_some()).collect();
+    assert_eq!(after.iter().map(|r| r["step"].as_u64().unwrap()).collect::<Vec<_>>(), [3, 4, 5, 6, 7, 8]);
+    let base = t.opt_s.lr;
+    for r in after {
+        assert!(r["smn_clamped"].as_f64().unwrap() < 0.99, "{r}");
+        assert!((r["lr_smn"].as_f64().unwrap() - 0.5 * base).abs() < 1e-12, "{r}");
+    }
 }

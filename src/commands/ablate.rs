@@ -42,36 +42,53 @@ pub struct RowResult {
     pub values: Vec<(String, f64)>,
 }
 
-/// Trains (or resumes, so a rerun only finishes what is missing) and evaluates every row.
+/// Trains (or resumes, so a rerun only finishes what is missing) and evaluates every row named by
+/// `rows` (all when empty). Rows outside `rows` that an earlier run in the same folder trained and
+/// evaluated (their `eval.json` exists) are evaluated again on this run's data and kept in the table,
+/// so a rerun with other `--rows` adds to the table instead of replacing it.
 pub fn ablate(o: &AblateOptions) -> Result<Vec<RowResult>> {
-    let mut results = vec![];
-    let rows: Vec<(&str, &str)> =
-        ROWS.iter().copied().filter(|(n, _)| o.rows.is_empty() || o.rows.iter().any(|r| r == n)).collect();
-    if rows.is_empty() {
+    let selected = |n: &str| o.rows.is_empty() || o.rows.iter().any(|r| r == n);
+    if !ROWS.iter().any(|(n, _)| selected(n)) {
         bail!("--rows {:?}: none of the known rows {:?}", o.rows, ROWS.iter().map(|r| r.0).collect::<Vec<_>>());
     }
-    for (name, label) in rows {
-        let overlay = o.overlays_dir.join(format!("{name}.toml"));
-        if !overlay.exists() {
-            bail!("ablation overlay {} does not exist", overlay.display());
-        }
-        let cfg = Config::load(o.base.as_deref(), &[&overlay], &o.sets)?;
+    let mut results = vec![];
+    for (name, label) in ROWS {
         let run_dir = o.out.join(name);
-        tracing::info!("ablation row {name} ({label}) -> {}", run_dir.display());
-        let ckpt = train(TrainOptions {
-            cfg,
-            run_dir: run_dir.clone(),
-            resume: true,
-            overwrite: false,
-            device: o.device,
-            seed: o.seed,
-            quiet: o.quiet,
-            max_steps: None,
-            init: None,
-        })?;
-        // The best checkpoint by validation where the config validates, else the last.
         let dir = crate::checkpoint::RunDir::new(&run_dir);
-        let model = Model::load(&dir.best_or_newest().unwrap_or(ckpt), o.device)?;
+        let ckpt = if selected(name) {
+            let overlay = o.overlays_dir.join(format!("{name}.toml"));
+            if !overlay.exists() {
+                bail!("ablation overlay {} does not exist", overlay.display());
+            }
+            let cfg = Config::load(o.base.as_deref(), &[&overlay], &o.sets)?;
+            tracing::info!("ablation row {name} ({label}) -> {}", run_dir.display());
+            let last = train(TrainOptions {
+                cfg,
+                run_dir: run_dir.clone(),
+                resume: true,
+                overwrite: false,
+                device: o.device,
+                seed: o.seed,
+                quiet: o.quiet,
+                max_steps: None,
+                init: None,
+            })?;
+            // An interrupted row is not a result: stop, so that a rerun resumes it.
+            if crate::run::stop_flag().load(std::sync::atomic::Ordering::SeqCst) {
+                bail!("interrupted in row {name} ({}): run the same command again to resume it", last.display());
+            }
+            // The best checkpoint by validation where the config validates, else the last.
+            dir.best_or_newest().unwrap_or(last)
+        } else if dir.eval_record().exists() {
+            let ckpt = dir
+                .best_or_newest()
+                .with_context(|| format!("{} has an eval.json but no checkpoint", run_dir.display()))?;
+            tracing::info!("ablation row {name} ({label}): kept from an earlier run, evaluated again");
+            ckpt
+        } else {
+            continue;
+        };
+        let model = Model::load(&ckpt, o.device)?;
         let values = evaluate(&model, &o.eval_data, o.eval_format)?;
         std::fs::write(dir.eval_record(), serde_json::to_string_pretty(&values)?)?;
         results.push(RowResult { name: name.into(), label: label.into(), values });
