@@ -222,11 +222,12 @@ pub fn smooth(values: &[f64], window: usize) -> Vec<f64> {
 
 /// Loss and validation curves: one panel per series (name, points (step, value)), with axes, five
 /// ticks on each with their values, the raw points in a light shade and their moving average over it
-/// (window 1/15 of the points), the end of the warm-up as a dashed line where `warmup_end` is given,
-/// and reference levels (`refs`: series name -> (label, value)) as dashed horizontal lines.
+/// (window 1/15 of the points), `markers` (step, label: the end of the warm-up, a rollback) as dashed
+/// vertical lines, and reference levels (`refs`: series name -> (label, value)) as dashed horizontal
+/// lines.
 pub fn plot_curves(
     series: &[(String, Vec<(f64, f64)>)],
-    warmup_end: Option<f64>,
+    markers: &[(f64, String)],
     refs: &std::collections::BTreeMap<String, Vec<(String, f64)>>,
 ) -> Canvas {
     let (pw, ph) = (380usize, 190usize);
@@ -271,13 +272,13 @@ pub fn plot_curves(
         cv.text(r as i64 - text_width("STEP", 1), b as i64 + 16, "STEP", 1, axis);
         cv.line(l, b, r, b, axis);
         cv.line(l, t, l, b, axis);
-        if let Some(wx) = warmup_end.filter(|w| *w > x0 && *w < x1) {
-            let (x, _) = px(wx, y0);
+        for (mx, label) in markers.iter().filter(|m| m.0 > x0 && m.0 < x1) {
+            let (x, _) = px(*mx, y0);
             for seg in 0..((b - t) / 6.0) as i64 {
                 let ya = t + seg as f64 * 6.0;
                 cv.line(x, ya, x, ya + 3.0, axis);
             }
-            cv.text(x as i64 + 3, t as i64 + 2, "WARM-UP", 1, axis);
+            cv.text(x as i64 + 3, t as i64 + 2, label, 1, axis);
         }
         for (label, v) in levels.iter().filter(|v| v.1.is_finite()) {
             let (_, y) = px(x0, *v);

@@ -453,12 +453,32 @@ pub fn sample_grid(trainer: &Trainer, a: &Tensor, b: &Tensor) -> Result<draw::Ca
     Ok(draw::image_grid(&["LEFT VIS", "FAKE NIR", "RIGHT NIR", "FAKE VIS", &title], &rows))
 }
 
-/// Draws `loss_curves.png` from the run's `metrics.jsonl`.
+/// Draws `loss_curves.png` from the run's `metrics.jsonl` (`curves_of`).
 pub fn plot_metrics(run: &Path) -> Result<PathBuf> {
     let dir = RunDir::new(run);
-    let text = std::fs::read_to_string(dir.metrics())?;
+    let c = curves_of(&std::fs::read_to_string(dir.metrics())?);
+    let path = dir.curves();
+    draw::plot_curves(&c.series, &c.markers, &c.refs).save(&path)?;
+    Ok(path)
+}
+
+/// What the loss curves draw, read from a `metrics.jsonl`.
+pub struct Curves {
+    /// (term, points (step, value)), in the order the terms first appear.
+    pub series: Vec<(String, Vec<(f64, f64)>)>,
+    /// (step, label): the end of the warm-up, and each step a rollback went back to.
+    pub markers: Vec<(f64, String)>,
+    /// Reference levels by term: (label, value).
+    pub refs: std::collections::BTreeMap<String, Vec<(String, f64)>>,
+}
+
+/// The curves of a `metrics.jsonl` text: every numeric term of the loss and value records by step,
+/// the references as levels, and for each rollback the points after its step left out (superseded by
+/// the rerun from there) and its step marked.
+pub fn curves_of(text: &str) -> Curves {
     let mut names: Vec<String> = vec![];
     let mut warmup_end = None;
+    let mut rollbacks: Vec<f64> = vec![];
     let mut refs: std::collections::BTreeMap<String, Vec<(String, f64)>> = Default::default();
     let mut series: std::collections::BTreeMap<String, Vec<(f64, f64)>> = Default::default();
     for line in text.lines() {
@@ -490,6 +510,8 @@ pub fn plot_metrics(run: &Path) -> Result<PathBuf> {
             for s in series.values_mut() {
                 s.retain(|p| p.0 <= step);
             }
+            rollbacks.retain(|r| *r < step);
+            rollbacks.push(step);
             continue;
         }
         if v["phase"] == "warmup" {
@@ -511,9 +533,8 @@ pub fn plot_metrics(run: &Path) -> Result<PathBuf> {
             }
         }
     }
-    let list: Vec<(String, Vec<(f64, f64)>)> =
-        names.iter().map(|n| (n.clone(), series.remove(n).unwrap_or_default())).collect();
-    let path = dir.curves();
-    draw::plot_curves(&list, warmup_end, &refs).save(&path)?;
-    Ok(path)
+    let series = names.iter().map(|n| (n.clone(), series.remove(n).unwrap_or_default())).collect();
+    let mut markers: Vec<(f64, String)> = warmup_end.map(|w| (w, "WARM-UP".to_string())).into_iter().collect();
+    markers.extend(rollbacks.into_iter().map(|r| (r, "ROLLBACK".to_string())));
+    Curves { series, markers, refs }
 }

@@ -478,3 +478,24 @@ fn a_dead_smn_is_rolled_back_to_its_last_healthy_checkpoint_with_half_the_learni
         assert!((r["lr_smn"].as_f64().unwrap() - 0.5 * base).abs() < 1e-12, "{r}");
     }
 }
+
+#[test]
+fn the_curves_leave_out_what_a_rollback_superseded_and_mark_its_step() {
+    let text = [
+        r#"{"step":10,"phase":"full","smn":1.0}"#,
+        r#"{"step":20,"phase":"full","smn":0.9}"#,
+        r#"{"step":30,"phase":"full","smn":5.0}"#,
+        r#"{"step":20,"kind":"val","val_epe":2.0}"#,
+        r#"{"step":20,"kind":"rollback","from_step":30.0,"smn_clamped":1.0,"smn_lr_scale":0.5}"#,
+        r#"{"step":30,"phase":"full","smn":0.8}"#,
+    ]
+    .join("\n");
+    let c = xstereo::run::curves_of(&text);
+    let smn = &c.series.iter().find(|s| s.0 == "smn").unwrap().1;
+    assert_eq!(smn, &[(10.0, 1.0), (20.0, 0.9), (30.0, 0.8)], "the dead step-30 point is gone, the rerun's is there");
+    assert!(
+        c.series.iter().all(|s| !["from_step", "smn_lr_scale"].contains(&s.0.as_str())),
+        "no rollback fields as terms"
+    );
+    assert_eq!(c.markers, [(20.0, "ROLLBACK".to_string())]);
+}
