@@ -294,20 +294,12 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
 }
 
 /// The last iteration up to `step` whose logged losses show a healthy SMN (`smn_clamped` under 10 %)
-/// in the run's `metrics.jsonl`, leaving out what a later rollback superseded: where a resumed run's
-/// rollback may go.
+/// in the run's `metrics.jsonl`, leaving out what a later rollback superseded (`curves_of`): where a
+/// resumed run's rollback may go.
 fn last_healthy_logged(dir: &RunDir, step: u64) -> Option<u64> {
-    let text = std::fs::read_to_string(dir.metrics()).ok()?;
-    let mut healthy: Vec<u64> = vec![];
-    for v in text.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()) {
-        let Some(s) = v["step"].as_u64() else { continue };
-        if v["kind"] == "rollback" {
-            healthy.retain(|h| *h <= s);
-        } else if v["smn_clamped"].as_f64().is_some_and(|c| c < HEALTHY_CLAMPED) {
-            healthy.push(s);
-        }
-    }
-    healthy.into_iter().filter(|h| *h <= step).max()
+    let curves = curves_of(&std::fs::read_to_string(dir.metrics()).ok()?);
+    let (_, clamped) = curves.series.iter().find(|(name, _)| name == "smn_clamped")?;
+    clamped.iter().filter(|(s, c)| *c < HEALTHY_CLAMPED && *s <= step as f64).map(|(s, _)| *s as u64).max()
 }
 
 /// The share of the SMN's finest disparities at the head's bounds above which it is dead (no gradient

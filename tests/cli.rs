@@ -102,6 +102,19 @@ fn simulate_procedural_writes_the_folder_layout() {
     assert_eq!(d.data, expect.disp.unwrap().data, "the written ground truth is the scene's, exactly");
 }
 
+/// Waits until `child` is training (a few lines in its `metrics`), sends it SIGTERM and returns its
+/// output.
+fn sigterm_once_training(child: std::process::Child, metrics: &std::path::Path) -> std::process::Output {
+    let t0 = std::time::Instant::now();
+    while std::fs::read_to_string(metrics).map(|s| s.lines().count()).unwrap_or(0) < 3 {
+        assert!(t0.elapsed().as_secs() < 120, "training did not start");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let st = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    assert!(st.success());
+    child.wait_with_output().unwrap()
+}
+
 #[test]
 fn sigterm_finishes_the_step_writes_a_checkpoint_and_resume_continues() {
     let dir = tempfile::tempdir().unwrap();
@@ -113,16 +126,8 @@ fn sigterm_finishes_the_step_writes_a_checkpoint_and_resume_continues() {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    // Wait until it is training (a few metrics lines), then ask it to stop.
     let metrics = run.join("metrics.jsonl");
-    let t0 = std::time::Instant::now();
-    while std::fs::read_to_string(&metrics).map(|s| s.lines().count()).unwrap_or(0) < 3 {
-        assert!(t0.elapsed().as_secs() < 120, "training did not start");
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    }
-    let st = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
-    assert!(st.success());
-    let out = child.wait_with_output().unwrap();
+    let out = sigterm_once_training(child, &metrics);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{err}");
     assert!(err.contains("interrupt") && err.contains("--resume"), "{err}");
@@ -152,15 +157,7 @@ fn sigterm_during_an_ablation_row_stops_without_scoring_the_unfinished_row() {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    let metrics = out.join("only_smn/metrics.jsonl");
-    let t0 = std::time::Instant::now();
-    while std::fs::read_to_string(&metrics).map(|s| s.lines().count()).unwrap_or(0) < 3 {
-        assert!(t0.elapsed().as_secs() < 120, "training did not start");
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    }
-    let st = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
-    assert!(st.success());
-    let o = child.wait_with_output().unwrap();
+    let o = sigterm_once_training(child, &out.join("only_smn/metrics.jsonl"));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success(), "an interrupted ablation is not a success: {err}");
     assert!(err.contains("interrupted in row only_smn") && err.contains("again to resume"), "{err}");
