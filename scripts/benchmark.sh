@@ -7,10 +7,13 @@
 #   train: rendered kitti2012_000070, eth3d_playground, mb2001_tsukuba + the 3 real VIS/NIR pairs
 #          of cross_spectral/ + 64 procedural scenes (256x192)
 #   test:  rendered mb2001_venus, mb2003_teddy, mb2003_cones, eth3d_terrace
-# Usage: scripts/benchmark.sh [OUT] [extra xstereo ablate args, e.g. --set train.iterations=100]
+# Usage: scripts/benchmark.sh [OUT] [--data-only] [extra xstereo ablate args, e.g. --set train.iterations=100]
+#        --data-only makes the rendered training and test folders and stops (for scripts/finetune_real.sh).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out="${1:-checkpoints/benchmark}"; shift || true
+data_only=0
+if [[ "${1:-}" == --data-only ]]; then data_only=1; shift; fi
 shared="${XSTEREO_SHARED_DATA:-../shared/data}"
 [[ -d "$shared/stereo_gt" ]] || { echo "benchmark: $shared/stereo_gt is absent" >&2; exit 1; }
 eval "$(scripts/libtorch.sh --env)"
@@ -27,6 +30,7 @@ for s in mb2001_venus mb2003_teddy mb2003_cones eth3d_terrace; do
   cp -r "$out/rendered/$s" "$out/test/"
   cp -r "$shared/stereo_gt/$s" "$out/test_rgb/"
 done
+if ((data_only)); then echo "benchmark: data in $out/train and $out/test"; exit 0; fi
 "$bin" ablate --config configs/cpu-small.toml --set data.format=folder --set "data.root=$out/train" \
   --eval-data "$out/test" --out "$out/ablate" --quiet "$@"
 # The same-spectrum control: the RGB originals of the same training scenes (no VIS/NIR pairs), the

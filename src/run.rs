@@ -197,29 +197,15 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
                     .then(|| last_healthy.and_then(|h| dir.checkpoints().into_iter().rev().find(|(s, _)| *s <= h)))
                     .flatten();
                 if let Some((to, ckpt)) = target {
-                    let (n, scale) = (trainer.rollbacks + 1, trainer.smn_lr_scale * 0.5);
-                    trainer.restore(&ckpt)?;
-                    trainer.rollbacks = n;
-                    trainer.set_smn_lr_scale(scale);
-                    // The checkpoints after it hold the dying network; a resume must not take them.
-                    for (s, p) in dir.checkpoints() {
-                        if s > to {
-                            std::fs::remove_dir_all(&p).with_context(|| format!("cannot remove {}", p.display()))?;
-                        }
-                    }
-                    let rec = [
-                        ("from_step".to_string(), done as f64),
-                        ("smn_clamped".to_string(), clamped.unwrap()),
-                        ("smn_lr_scale".to_string(), scale),
-                    ];
-                    metrics.values(to, "rollback", &rec)?;
-                    tracing::warn!(
-                        "step {done}: the SMN's disparities sit at the head's bounds on over 99 % of pixels, where the \
-                         clamp passes no gradient: rolled back to step {to} ({}), the SMN's learning rate now x{scale} \
-                         (rollback {n} of at most {})",
-                        ckpt.display(),
-                        t.dead_smn_rollbacks
-                    );
+                    roll_back(
+                        &mut trainer,
+                        &dir,
+                        &mut metrics,
+                        (to, &ckpt),
+                        done,
+                        clamped.unwrap(),
+                        t.dead_smn_rollbacks,
+                    )?;
                     loader = Loader::new(
                         src.clone(),
                         Prepare::from_config(&cfg),
@@ -291,6 +277,44 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
     let ckpt = last_ckpt.unwrap();
     tracing::info!("checkpoint {}", ckpt.display());
     Ok(ckpt)
+}
+
+/// A rollback from a dead SMN (README "Training"), logged at step `done` with `clamped` of its
+/// disparities at the head's bounds: `trainer` restored from checkpoint `ckpt` of step `to`, the
+/// SMN's learning rate halved, the checkpoints after `to` removed (they hold the dying network, and a
+/// resume must not take them), a `rollback` record in `metrics.jsonl` and a warning. The caller
+/// rebuilds the loader at the restored step.
+fn roll_back(
+    trainer: &mut Trainer,
+    dir: &RunDir,
+    metrics: &mut MetricsWriter,
+    (to, ckpt): (u64, &Path),
+    done: u64,
+    clamped: f64,
+    most: u32,
+) -> Result<()> {
+    let (n, scale) = (trainer.rollbacks + 1, trainer.smn_lr_scale * 0.5);
+    trainer.restore(ckpt)?;
+    trainer.rollbacks = n;
+    trainer.set_smn_lr_scale(scale);
+    for (s, p) in dir.checkpoints() {
+        if s > to {
+            std::fs::remove_dir_all(&p).with_context(|| format!("cannot remove {}", p.display()))?;
+        }
+    }
+    let rec = [
+        ("from_step".to_string(), done as f64),
+        ("smn_clamped".to_string(), clamped),
+        ("smn_lr_scale".to_string(), scale),
+    ];
+    metrics.values(to, "rollback", &rec)?;
+    tracing::warn!(
+        "step {done}: the SMN's disparities sit at the head's bounds on over 99 % of pixels, where the clamp \
+         passes no gradient: rolled back to step {to} ({}), the SMN's learning rate now x{scale} (rollback {n} \
+         of at most {most})",
+        ckpt.display()
+    );
+    Ok(())
 }
 
 /// The last iteration up to `step` whose logged losses show a healthy SMN (`smn_clamped` under 10 %)
