@@ -10,7 +10,7 @@
 #               mb2001_tsukuba), never on the test scenes
 # Usage: scripts/finetune_real.sh PROTOCOL_OUT BENCH_OUT [extra settings of the fine-tuning, e.g.
 #        --set train.iterations=200]; PROTOCOL_OUT from scripts/protocol.sh, BENCH_OUT from
-#        scripts/benchmark.sh (its rendered test and training scenes and its table's constants).
+#        scripts/benchmark.sh (its rendered test and training scenes).
 #        FINETUNE_OUT=DIR writes the runs and the table there (default BENCH_OUT/finetune), so that
 #        another fine-tuning budget can sit beside the first. FINETUNE_ROWS="stnf_smn_aux" fine-tunes
 #        only the rows named (default: "only_smn stnf_smn_aux"). A PROTOCOL_OUT may be assembled from
