@@ -30,6 +30,7 @@ done
 eval "$(scripts/libtorch.sh --env)"
 cargo build --release --quiet
 bin=target/release/xstereo
+source scripts/finetune.sh
 out="${FINETUNE_OUT:-$bench/finetune}"
 mkdir -p "$out"
 # The unlabeled test pairs: images only.
@@ -47,12 +48,7 @@ for row in $rows; do
   ckpt="$proto/ablate/$row/best"
   "$bin" eval --checkpoint "$ckpt" --data "$bench/test" --json "$out/${row}_zero_shot.json" >/dev/null
   run="$out/$row"
-  if [[ -f "$run/config.toml" ]]; then "$bin" train --resume "$run" --quiet; else
-    "$bin" train --init "$ckpt" --config "$ckpt/config.toml" --set data.format=folder --set "data.root=$out/pairs" \
-      --set data.val=folder --set "data.val_root=$out/val" --set train.iterations=300 \
-      --set train.warmup_iterations=0 --set train.val_every=50 --set train.checkpoint_every=50 "$@" \
-      --out "$run" --quiet
-  fi
+  finetune "$bin" "$ckpt" "$out/pairs" "$out/val" "$run" "$@"
   "$bin" eval --checkpoint "$run/best" --data "$bench/test" --json "$out/${row}_fine_tuned.json" >/dev/null
 done
 python3 - "$proto" "$out" $rows <<'PY'

@@ -29,25 +29,21 @@ cargo build --release --quiet
 bin=target/release/xstereo
 source scripts/real_nir_data.sh
 real_nir_data "$bin" "$out" "${REAL_NIR_FIELDS:-1}"
-finetune() { # CHECKPOINT SPECTRUM RUN
-  if [[ -f "$3/config.toml" ]]; then "$bin" train --resume "$3" --quiet; else
-    "$bin" train --init "$1" --config "$1/config.toml" --set data.format=folder --set "data.root=$out/$2/train" \
-      --set data.val=folder --set "data.val_root=$out/$2/val" --set train.iterations=300 \
-      --set train.warmup_iterations=0 --set train.val_every=50 --set train.checkpoint_every=50 "${@:4}" \
-      --out "$3" --quiet
-  fi
+source scripts/finetune.sh
+tune() { # CHECKPOINT SPECTRUM RUN [--set ...]
+  finetune "$bin" "$1" "$out/$2/train" "$out/$2/val" "$3" "${@:4}"
 }
 for row in only_smn stnf_smn_aux; do
   ckpt="$proto/ablate/$row/best"
   "$bin" eval --checkpoint "$ckpt" --data "$out/nir/test" --json "$out/${row}_zero_shot.json" >/dev/null
-  finetune "$ckpt" nir "$out/$row" "$@"
+  tune "$ckpt" nir "$out/$row" "$@"
   "$bin" eval --checkpoint "$out/$row/best" --data "$out/nir/test" --json "$out/${row}_fine_tuned.json" >/dev/null
 done
-finetune "$proto/ablate/stnf_smn_aux/best" nir "$out/stnf_smn_aux_every1" --set train.stn_every=1 "$@"
+tune "$proto/ablate/stnf_smn_aux/best" nir "$out/stnf_smn_aux_every1" --set train.stn_every=1 "$@"
 "$bin" eval --checkpoint "$out/stnf_smn_aux_every1/best" --data "$out/nir/test" \
   --json "$out/stnf_smn_aux_every1_fine_tuned.json" >/dev/null
 "$bin" eval --checkpoint "$proto/same_spectrum/best" --data "$out/vis/test" --json "$out/same_spectrum_zero_shot.json" >/dev/null
-finetune "$proto/same_spectrum/best" vis "$out/same_spectrum" "$@"
+tune "$proto/same_spectrum/best" vis "$out/same_spectrum" "$@"
 "$bin" eval --checkpoint "$out/same_spectrum/best" --data "$out/vis/test" --json "$out/same_spectrum_fine_tuned.json" >/dev/null
 # The references (the constants, StereoSGBM on VIS/NIR, on the left view's true NIR, on its cubic NIR and
 # on VIS/VIS) and a same-spectrum matcher on each fine-tuned full method's translation (real_nir_data.sh).

@@ -153,6 +153,11 @@ pub struct ModelConfig {
     /// Scaling of the SMN's raw predictions (eta).
     pub eta: f64,
     pub smn_input: SmnInput,
+    /// DispNetC's correlation in the SMN over displacements 0..=D pixels at 1/4 of the input (ours;
+    /// 0: DispNetS, the paper's).
+    pub smn_correlation: i64,
+    /// Where the correlation is: 4 (after conv2, at 1/4 of the input: DispNetC's) or 2 (after conv1).
+    pub smn_correlation_scale: i64,
     /// G_B (and G_AB) output one NIR channel, replicated to 3, as real NIR has R = G = B (the paper's
     /// generators output 3 free channels).
     pub grey_nir: bool,
@@ -173,6 +178,8 @@ impl Default for ModelConfig {
             cyclegan_res_blocks: 9,
             eta: 0.008,
             smn_input: SmnInput::Concat,
+            smn_correlation: 0,
+            smn_correlation_scale: 4,
             grey_nir: false,
             stn_upsample: Upsample::Transpose,
             stn_colour_path: false,
@@ -481,6 +488,12 @@ impl Config {
             if v == 0 {
                 bail!("config: {key} must be at least 1");
             }
+        }
+        if self.model.smn_correlation < 0 {
+            bail!("config: model.smn_correlation must be 0 (DispNetS) or a number of displacements");
+        }
+        if !matches!(self.model.smn_correlation_scale, 2 | 4) {
+            bail!("config: model.smn_correlation_scale must be 2 or 4 (1/2 or 1/4 of the input)");
         }
         if self.train.keep_checkpoints == 0 {
             bail!("config: train.keep_checkpoints must be at least 1");

@@ -14,16 +14,22 @@ fn conv(cin: i64, cout: i64, k: i64) -> i64 {
 
 #[test]
 fn shapes_of_every_network_at_tiny_sizes() {
-    for (translator, input, up) in [
-        ("fcyclegan", "concat", "transpose"),
-        ("cyclegan", "concat", "transpose"),
-        ("fcyclegan", "ori", "transpose"),
-        ("fcyclegan", "concat", "resize"),
+    for (translator, input, up, corr) in [
+        ("fcyclegan", "concat", "transpose", 0i64),
+        ("cyclegan", "concat", "transpose", 0),
+        ("fcyclegan", "ori", "transpose", 0),
+        ("fcyclegan", "concat", "resize", 0),
+        ("fcyclegan", "concat", "transpose", 4),
+        ("fcyclegan", "ori", "transpose", 3),
+        ("fcyclegan", "concat", "transpose", -6),
     ] {
         let cfg = tiny_with(&[
             &format!("model.translator=\"{translator}\""),
             &format!("model.smn_input=\"{input}\""),
             &format!("model.stn_upsample=\"{up}\""),
+            // A negative entry here: that many displacements at 1/2 of the input.
+            &format!("model.smn_correlation={}", corr.abs()),
+            &format!("model.smn_correlation_scale={}", if corr < 0 { 2 } else { 4 }),
         ]);
         let nets = Networks::new(&cfg, Device::Cpu);
         let x = Tensor::rand([2, 3, 64, 128], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
@@ -47,6 +53,54 @@ fn shapes_of_every_network_at_tiny_sizes() {
             assert!(lo >= 0.0 && hi <= 1.0, "disparity fraction clamped to [0, 1]: {lo}..{hi}");
         }
     }
+}
+
+/// DispNetC's correlation against the definition written as loops, and on a right view that is the
+/// left shifted by a known number of pixels, where the cost peaks at that displacement.
+#[test]
+fn the_correlation_is_the_channel_mean_of_products_at_each_displacement() {
+    use xstereo::models::dispnet::correlation;
+    tch::manual_seed(3);
+    let (n, c, h, w, dmax) = (2i64, 5i64, 3i64, 9i64, 4i64);
+    let l = Tensor::randn([n, c, h, w], (Kind::Double, Device::Cpu));
+    let r = Tensor::randn([n, c, h, w], (Kind::Double, Device::Cpu));
+    let got = correlation(&l, &r, dmax);
+    assert_eq!(got.size(), vec![n, dmax + 1, h, w]);
+    for b in 0..n {
+        for d in 0..=dmax {
+            for y in 0..h {
+                for x in 0..w {
+                    let want = if x - d < 0 {
+                        0.0
+                    } else {
+                        (0..c).map(|k| l.double_value(&[b, k, y, x]) * r.double_value(&[b, k, y, x - d])).sum::<f64>()
+                            / c as f64
+                    };
+                    let v = got.double_value(&[b, d, y, x]);
+                    assert!((v - want).abs() < 1e-12, "b {b} d {d} y {y} x {x}: {v} against {want}");
+                }
+            }
+        }
+    }
+    // right(x) = left(x + 3): the match of left x is right x - 3, so the cost peaks at d = 3.
+    let wide = Tensor::randn([1, 16, 4, 20], (Kind::Double, Device::Cpu));
+    let (left, right) = (wide.narrow(3, 0, 16), wide.narrow(3, 3, 16));
+    let best = correlation(&left, &right, 6).narrow(3, 6, 10).argmax(1, false);
+    assert_eq!(best.eq(3).all().int64_value(&[]), 1, "argmax over displacements: {best}");
+}
+
+/// DispNetC at the paper's widths: conv1 sees one view (6 channels), conv3a the 1x1 redir (64) and the
+/// D + 1 costs instead of conv2's 128 channels; everything else is DispNetS's table.
+#[test]
+fn dispnet_c_differs_from_dispnet_s_by_its_front_end_alone() {
+    let count = |corr: i64| {
+        let vs = tch::nn::VarStore::new(Device::Cpu);
+        let _net = DispNet::new(&vs.root() / "smn", 12, 1.0, 0.008, corr, 4);
+        count_params(&vs, "")
+    };
+    let d = 40;
+    let want = conv(6, 64, 7) - conv(12, 64, 7) + conv(128, 64, 1) + conv(64 + d + 1, 256, 5) - conv(128, 256, 5);
+    assert_eq!(count(d) - count(0), want);
 }
 
 #[test]

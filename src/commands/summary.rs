@@ -32,7 +32,12 @@ pub fn report(cfg: &Config, shapes: bool) -> String {
     let c = counts(&nets);
     let mut s = String::new();
     let (w, h) = cfg.input_size();
-    let _ = writeln!(s, "translator {:?}, SMN input {:?}, input {w}x{h}", cfg.model.translator, cfg.model.smn_input);
+    let m = &cfg.model;
+    let smn = match m.smn_correlation {
+        0 => "DispNetS".to_string(),
+        d => format!("DispNetC, correlation 0..{d} at 1/{}", m.smn_correlation_scale),
+    };
+    let _ = writeln!(s, "translator {:?}, SMN {smn}, SMN input {:?}, input {w}x{h}", m.translator, m.smn_input);
     let _ = writeln!(s, "{:<8} {:>14}", "network", "parameters");
     for (n, p) in &c.rows {
         let _ = writeln!(s, "{n:<8} {p:>14}");

@@ -4,6 +4,14 @@
 //! the input, multi-scale as monodepth) are returned, each with 2 channels (left and right disparity).
 //! Disparity head: a fraction of the input width, clamp(eta * raw, 0, 1), so in pixels it lies in
 //! [0, width] (METHOD.md "(choice)": the fraction, as DMC on the same data with the same eta).
+//!
+//! With `model.smn_correlation = D > 0` (ours, off in the paper's config) it is DispNetC's front end
+//! instead (Mayer et al. 2016): conv1 and conv2 run on each view alone with shared weights, the left
+//! view's conv2 features are correlated with the right's at displacements 0..D (pixels at 1/4 of the
+//! input), and conv3a takes that cost volume beside a 1x1 "redir" of the left features. Everything
+//! from conv3a on, the skips (the left view's features) and the heads are as DispNetS. With
+//! `model.smn_correlation_scale = 2` the correlation comes after conv1 instead (1/2 of the input), and
+//! conv2 takes the costs and the redir.
 
 use super::layers::{ch, instance_norm, kaiming_conv, kaiming_upconv, lrelu, prediction_conv, Conv};
 use tch::nn::{self, Module};
@@ -14,6 +22,12 @@ const SLOPE: f64 = 0.1;
 #[derive(Debug)]
 pub struct DispNet {
     enc: Vec<Conv>,
+    /// DispNetC's 1x1 convolution of the left view's conv2 features (None: DispNetS).
+    redir: Option<Conv>,
+    /// Largest displacement of the correlation, in pixels at its scale (0: DispNetS).
+    max_disp: i64,
+    /// How many encoder layers run on each view alone before the correlation: 2 (at 1/4) or 1 (at 1/2).
+    siamese: usize,
     pr6: Conv,
     upconv: Vec<Conv>,
     iconv: Vec<Conv>,
@@ -47,8 +61,12 @@ impl Disparities {
 }
 
 impl DispNet {
-    /// `in_ch`: 12 for the `concat` input, 6 for `ori`.
-    pub fn new(p: nn::Path, in_ch: i64, width: f64, eta: f64) -> Self {
+    /// `in_ch`: 12 for the `concat` input, 6 for `ori` (half of them each view's). `max_disp`: DispNetC's
+    /// correlation over displacements 0..=max_disp at 1/`corr_scale` of the input (2 or 4); 0 for
+    /// DispNetS.
+    pub fn new(p: nn::Path, in_ch: i64, width: f64, eta: f64, max_disp: i64, corr_scale: i64) -> Self {
+        assert!(corr_scale == 2 || corr_scale == 4, "the correlation is at 1/2 or 1/4 of the input");
+        let siamese = if corr_scale == 2 { 1 } else { 2 };
         let c = |n| ch(n, width);
         // (name, out channels, kernel, stride) of the encoder, as the DispNetS table.
         let table: [(&str, i64, i64, i64); 10] = [
@@ -64,8 +82,14 @@ impl DispNet {
             ("conv6b", 1024, 3, 1),
         ];
         let mut enc = Vec::new();
-        let mut cin = in_ch;
-        for (name, cout, k, s) in table {
+        let mut redir = None;
+        // DispNetC: conv1 (and conv2) see one view (half the channels); the next the redir and the costs.
+        let mut cin = if max_disp > 0 { in_ch / 2 } else { in_ch };
+        for (i, (name, cout, k, s)) in table.into_iter().enumerate() {
+            if max_disp > 0 && i == siamese {
+                redir = Some(kaiming_conv(&p / "redir", cin, c(64), 1, 1));
+                cin = c(64) + max_disp + 1;
+            }
             enc.push(kaiming_conv(&p / name, cin, c(cout), k, s));
             cin = c(cout);
         }
@@ -82,7 +106,7 @@ impl DispNet {
             pr.push(prediction_conv(&p / format!("pr{k}"), u));
             prev = u;
         }
-        DispNet { enc, pr6, upconv, iconv, pr, eta, compute: Kind::Float }
+        DispNet { enc, redir, max_disp, siamese, pr6, upconv, iconv, pr, eta, compute: Kind::Float }
     }
 
     /// The SMN input: instance-normalised left and right images concatenated on channels.
@@ -94,7 +118,20 @@ impl DispNet {
     pub fn forward(&self, x: &Tensor) -> Disparities {
         let mut feats = Vec::with_capacity(10);
         let mut y = x.to_kind(self.compute);
-        for conv in &self.enc {
+        let mut enc = self.enc.iter();
+        if let Some(redir) = &self.redir {
+            // Both views through the shared layers in one batch, [left; right]; the left's are the skips.
+            let (n, c) = (y.size()[0], y.size()[1] / 2);
+            let mut views = Tensor::cat(&[y.narrow(1, 0, c), y.narrow(1, c, c)], 0);
+            for conv in enc.by_ref().take(self.siamese) {
+                views = lrelu(&conv.forward(&views), SLOPE);
+                feats.push(views.narrow(0, 0, n));
+            }
+            let (l, r) = (views.narrow(0, 0, n), views.narrow(0, n, n));
+            let costs = lrelu(&correlation(&l, &r, self.max_disp), SLOPE);
+            y = Tensor::cat(&[lrelu(&redir.forward(&l), SLOPE), costs], 1);
+        }
+        for conv in enc {
             y = lrelu(&conv.forward(&y), SLOPE);
             feats.push(y.shallow_clone());
         }
@@ -114,4 +151,15 @@ impl DispNet {
         let scales = outs[1..].iter().rev().map(|r| (r.to_kind(Kind::Float) * self.eta).clamp(0.0, 1.0)).collect();
         Disparities { scales }
     }
+}
+
+/// DispNetC's correlation (FlowNet's, along the rows only, kernel 1): the channel mean of
+/// `left(x) * right(x - d)` for d = 0..=max_disp, [N, max_disp + 1, H, W] for features [N, C, H, W].
+/// Where x - d falls off the right view the cost is 0.
+pub fn correlation(left: &Tensor, right: &Tensor, max_disp: i64) -> Tensor {
+    let w = left.size()[3];
+    let padded = right.constant_pad_nd([max_disp, 0, 0, 0]);
+    let costs: Vec<Tensor> =
+        (0..=max_disp).map(|d| (left * padded.narrow(3, max_disp - d, w)).mean_dim(1, true, left.kind())).collect();
+    Tensor::cat(&costs, 1)
 }

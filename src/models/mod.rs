@@ -45,7 +45,14 @@ impl Networks {
             d_a: PatchGan::new(&disc_vs.root() / "d_a", m.stn_width),
             d_b: PatchGan::new(&disc_vs.root() / "d_b", m.stn_width),
         });
-        let smn = DispNet::new(&smn_vs.root() / "smn", smn_channels(m.smn_input), m.smn_width, m.eta);
+        let smn = DispNet::new(
+            &smn_vs.root() / "smn",
+            smn_channels(m.smn_input),
+            m.smn_width,
+            m.eta,
+            m.smn_correlation,
+            m.smn_correlation_scale,
+        );
         let mut nets = Networks { stn_vs, disc_vs, smn_vs, gan, smn };
         nets.set_precision(cfg.train.precision);
         nets
