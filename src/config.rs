@@ -153,8 +153,8 @@ pub struct ModelConfig {
     /// Scaling of the SMN's raw predictions (eta).
     pub eta: f64,
     pub smn_input: SmnInput,
-    /// DispNetC's correlation in the SMN over displacements 0..=D pixels at 1/4 of the input (ours;
-    /// 0: DispNetS, the paper's).
+    /// DispNetC's correlation in the SMN over displacements 0..=D pixels at 1/`smn_correlation_scale`
+    /// of the input (ours; 0: DispNetS, the paper's).
     pub smn_correlation: i64,
     /// Where the correlation is: 4 (after conv2, at 1/4 of the input: DispNetC's) or 2 (after conv1).
     pub smn_correlation_scale: i64,

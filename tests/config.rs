@@ -86,6 +86,8 @@ fn bad_values_are_rejected_with_the_key() {
         ("loss.aux_disparity=\"gt\"", "aux_disparity"),
         ("train.smn_lr_schedule=\"step\"", "smn_lr_schedule"),
         ("train.stn_every=0", "train.stn_every"),
+        ("model.smn_correlation=-1", "model.smn_correlation"),
+        ("model.smn_correlation_scale=3", "model.smn_correlation_scale"),
     ];
     for (set, needle) in cases {
         let e = format!("{:#}", Config::load(None, NONE, &[set.to_string()]).unwrap_err());

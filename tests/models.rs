@@ -14,22 +14,22 @@ fn conv(cin: i64, cout: i64, k: i64) -> i64 {
 
 #[test]
 fn shapes_of_every_network_at_tiny_sizes() {
-    for (translator, input, up, corr) in [
-        ("fcyclegan", "concat", "transpose", 0i64),
-        ("cyclegan", "concat", "transpose", 0),
-        ("fcyclegan", "ori", "transpose", 0),
-        ("fcyclegan", "concat", "resize", 0),
-        ("fcyclegan", "concat", "transpose", 4),
-        ("fcyclegan", "ori", "transpose", 3),
-        ("fcyclegan", "concat", "transpose", -6),
+    // (translator, SMN input, STN upsampling, correlation displacements, correlation scale)
+    for (translator, input, up, corr, scale) in [
+        ("fcyclegan", "concat", "transpose", 0, 4),
+        ("cyclegan", "concat", "transpose", 0, 4),
+        ("fcyclegan", "ori", "transpose", 0, 4),
+        ("fcyclegan", "concat", "resize", 0, 4),
+        ("fcyclegan", "concat", "transpose", 4, 4),
+        ("fcyclegan", "ori", "transpose", 3, 4),
+        ("fcyclegan", "concat", "transpose", 6, 2),
     ] {
         let cfg = tiny_with(&[
             &format!("model.translator=\"{translator}\""),
             &format!("model.smn_input=\"{input}\""),
             &format!("model.stn_upsample=\"{up}\""),
-            // A negative entry here: that many displacements at 1/2 of the input.
-            &format!("model.smn_correlation={}", corr.abs()),
-            &format!("model.smn_correlation_scale={}", if corr < 0 { 2 } else { 4 }),
+            &format!("model.smn_correlation={corr}"),
+            &format!("model.smn_correlation_scale={scale}"),
         ]);
         let nets = Networks::new(&cfg, Device::Cpu);
         let x = Tensor::rand([2, 3, 64, 128], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
