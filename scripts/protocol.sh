@@ -7,7 +7,8 @@
 # control (Only SMN trained and tested with the right view in VIS: what matching can reach when the
 # spectra agree), and StereoSGBM on the full method's fake NIR of the left view against the real NIR
 # (how well a same-spectrum matcher does on the translation), and on the left view's true NIR (what a
-# perfect translator would give).
+# perfect translator would give). The learned rows are scored again after occlusion filling by the
+# left-right check of the SMN's two disparities (`--lr-fill 1`, E74), each beside its raw row.
 # Usage: scripts/protocol.sh [OUT] [extra settings for every row, e.g. --set train.iterations=800]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -32,6 +33,12 @@ else
     --set loss.nir_fit=false --out "$ctrl" --quiet
 fi
 "$bin" eval --checkpoint "$ctrl/best" --data "$out/test_vis" --json "$out/same_spectrum.json" >/dev/null
+for r in only_smn stnf_smn_aux; do
+  "$bin" eval --checkpoint "$out/ablate/$r/best" --data "$out/test" --lr-fill 1 --json "$out/${r}_lr_fill.json" \
+    >/dev/null
+done
+"$bin" eval --checkpoint "$ctrl/best" --data "$out/test_vis" --lr-fill 1 --json "$out/same_spectrum_lr_fill.json" \
+  >/dev/null
 source scripts/sgbm_venv.sh
 # How well a same-spectrum matcher does on the translation: StereoSGBM on the full method's fake NIR of
 # the left view against the real NIR right view (if the translator is good, this approaches SGBM on
@@ -73,6 +80,13 @@ row("StereoSGBM on the full method's fake NIR of the left view", "NIR", json.loa
 row("StereoSGBM on the left view's true NIR (a perfect translator)", "NIR", json.load(open(f"{out}/sgbm_true_nir.json"))["mean"])
 row("StereoSGBM", "VIS (same spectrum)", json.load(open(f"{out}/sgbm_vis.json"))["mean"])
 row("Only SMN, same-spectrum control", "VIS (same spectrum)", json.load(open(f"{out}/same_spectrum.json"))["mean"])
+# Each learned row after occlusion filling by the left-right check (infer / eval --lr-fill 1).
+for r in rows:
+    if r["row"] in ("only_smn", "stnf_smn_aux"):
+        row(f"{r['method']}, occlusion-filled (`--lr-fill 1`)", "NIR",
+            json.load(open(f"{out}/{r['row']}_lr_fill.json"))["mean"])
+row("Only SMN, same-spectrum control, occlusion-filled (`--lr-fill 1`)", "VIS (same spectrum)",
+    json.load(open(f"{out}/same_spectrum_lr_fill.json"))["mean"])
 # The full method's translation at its best checkpoint (validation scenes), beside the references.
 best = json.load(open(f"{out}/ablate/stnf_smn_aux/best/val.json"))
 refs = next(json.loads(l) for l in open(f"{out}/ablate/stnf_smn_aux/metrics.jsonl") if '"reference"' in l)

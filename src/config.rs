@@ -304,6 +304,11 @@ pub struct TrainConfig {
     /// checkpoint from before (the last log with under 10 % at the bounds) and goes on from there with
     /// the SMN's learning rate halved, at most this many times in a run (0: only warn).
     pub dead_smn_rollbacks: u32,
+    /// The share of the SMN's finest disparities at the head's bounds, in one log, above which the run
+    /// rolls back as from a dead SMN (0.99: only a dead one). Lower catches a blow-up that the SMN
+    /// survives but needs many steps to recover from (E74: 0.4); a scene whose true disparities sit at
+    /// the bounds (sky at 0) would trip a low one. Between 0.1 (the healthy share) and 1.
+    pub rollback_clamped: f64,
 }
 
 impl Default for TrainConfig {
@@ -332,6 +337,7 @@ impl Default for TrainConfig {
             aux_translations: AuxTranslations::Keep,
             stn_every: 1,
             dead_smn_rollbacks: 3,
+            rollback_clamped: 0.99,
         }
     }
 }
@@ -494,6 +500,13 @@ impl Config {
         }
         if !matches!(self.model.smn_correlation_scale, 2 | 4) {
             bail!("config: model.smn_correlation_scale must be 2 or 4 (1/2 or 1/4 of the input)");
+        }
+        if !(self.train.rollback_clamped > 0.1 && self.train.rollback_clamped <= 1.0) {
+            bail!(
+                "config: train.rollback_clamped = {} must be above 0.1 (the share under which the SMN counts as \
+                 healthy) and at most 1",
+                self.train.rollback_clamped
+            );
         }
         if self.train.keep_checkpoints == 0 {
             bail!("config: train.keep_checkpoints must be at least 1");

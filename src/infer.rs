@@ -54,8 +54,19 @@ impl Model {
     }
 
     pub fn disparity_pair(&self, p: &RawPair) -> Result<Pfm> {
-        self.disparity(&p.left, &p.right)
-            .map_err(|e| e.context(format!("pair {} / {}", p.left_path.display(), p.right_path.display())))
+        self.disparity_pair_filled(p, None)
+    }
+
+    /// The left disparity of a pair, with occlusion filling at `lr_fill` px where it is given
+    /// (`outputs::lr_fill`).
+    pub fn disparity_pair_filled(&self, p: &RawPair, lr_fill: Option<f64>) -> Result<Pfm> {
+        let (d_l, d_r) = self
+            .disparity_lr(&p.left, &p.right)
+            .map_err(|e| e.context(format!("pair {} / {}", p.left_path.display(), p.right_path.display())))?;
+        Ok(match lr_fill {
+            Some(px) => crate::outputs::lr_fill(&d_l, &d_r, px),
+            None => d_l,
+        })
     }
 }
 

@@ -168,6 +168,18 @@ struct EvalArgs {
     /// `oracle` (each pair's mean true disparity: it reads the ground truth; no checkpoint needed).
     #[arg(long, value_enum, ignore_case = true)]
     constant: Option<ConstantKind>,
+    /// Score the disparities after occlusion filling at this left-right threshold in pixels (as `infer
+    /// --lr-fill`).
+    #[arg(long, value_name = "PX", value_parser = positive_px, allow_negative_numbers = true)]
+    lr_fill: Option<f64>,
+}
+
+/// A left-right threshold in pixels: a finite number above 0.
+fn positive_px(s: &str) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("{s:?} is not a threshold in pixels (a number above 0)")),
+    }
 }
 
 /// The constants every learned row must beat (`eval --constant`).
@@ -317,9 +329,15 @@ struct OutputArgs {
     /// PFM (and a picture beside it, .png).
     #[arg(long)]
     confidence: Option<PathBuf>,
-    /// Write NaN into the disparity (and +inf into the depth) where the confidence is below this.
+    /// Write NaN into the disparity (and +inf into the depth) where the confidence is below this (the
+    /// confidence of the raw disparity: with --lr-fill the filled pixels are the ones masked).
     #[arg(long)]
     mask_below: Option<f32>,
+    /// Occlusion filling: where the SMN's left and right disparities disagree by more than PX pixels
+    /// (occluded and out-of-view pixels, mostly), the lower of the nearest consistent disparities in the
+    /// row (README, E74: 1 px chosen on the validation scenes).
+    #[arg(long, value_name = "PX", value_parser = positive_px, allow_negative_numbers = true)]
+    lr_fill: Option<f64>,
     /// KITTI's 16-bit PNG disparity (value = d * 256, 0 = invalid).
     #[arg(long)]
     kitti: Option<PathBuf>,
@@ -412,9 +430,13 @@ fn write_outputs(
         bail!("--depth, --depth-png and --ply need --focal F --baseline B (or --calib calib.txt)");
     }
     let pair = || format!("pair {} / {}", left.display(), right.display());
-    let (mut d, d_r) = model.disparity_lr(l, r).with_context(pair)?;
+    let (raw, d_r) = model.disparity_lr(l, r).with_context(pair)?;
+    let mut d = match extra.lr_fill {
+        Some(px) => outputs::lr_fill(&raw, &d_r, px),
+        None => raw.clone(),
+    };
     if extra.confidence.is_some() || extra.mask_below.is_some() {
-        let conf = outputs::lr_confidence(&d, &d_r, 1.0);
+        let conf = outputs::lr_confidence(&raw, &d_r, 1.0);
         if let Some(p) = &extra.confidence {
             io::write_pfm(p, &conf)?;
             draw::disparity_picture(&conf.data, conf.w, conf.h, (0.0, 1.0)).save(&p.with_extension("png"))?;
@@ -625,7 +647,7 @@ fn eval_cmd(g: &Global, a: EvalArgs) -> Result<()> {
             let cols = (!a.collections.is_empty()).then_some(a.collections.as_slice());
             let src = eval::EvalSource::open(root, format, cols)?;
             let b = bar(src.len() as u64);
-            let r = src.run(|p| model.disparity_pair(p), || b.inc(1))?;
+            let r = src.run(|p| model.disparity_pair_filled(p, a.lr_fill), || b.inc(1))?;
             b.finish_and_clear();
             match &r {
                 eval::Report::Materials(m) => {
@@ -636,6 +658,10 @@ fn eval_cmd(g: &Global, a: EvalArgs) -> Result<()> {
             serde_json::to_value(&r)?
         }
     };
+    let mut value = value;
+    if let (Some(px), Some(obj)) = (a.lr_fill, value.as_object_mut()) {
+        obj.insert("lr_fill_px".into(), serde_json::json!(px));
+    }
     if let Some(j) = &a.json {
         write_json(j, &value)?;
     }

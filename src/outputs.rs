@@ -1,7 +1,8 @@
 //! What stereo users feed a disparity map into, as pure functions of arrays: depth in the baseline's
 //! units (`f B / (d + doffs)`, Middlebury's `calib.txt` accepted), a per-pixel confidence from the
-//! left-right consistency of the SMN's two disparities (the paper's L_lr), KITTI's 16-bit PNG
-//! disparity (value = d * 256, 0 = invalid) both ways, and a coloured binary PLY point cloud.
+//! left-right consistency of the SMN's two disparities (the paper's L_lr) and the occlusion filling
+//! it allows, KITTI's 16-bit PNG disparity (value = d * 256, 0 = invalid) both ways, and a coloured
+//! binary PLY point cloud.
 //! Invalid depth is +inf, the convention of our PFM ground truth and Middlebury's; a disparity masked
 //! by its confidence is NaN.
 
@@ -82,12 +83,12 @@ pub fn depth(disp: &Pfm, c: &Calib) -> Pfm {
     Pfm::grey(disp.w, disp.h, data)
 }
 
-/// Confidence in [0, 1] of the left disparity from its agreement with the right one:
-/// exp(-|d_l(x) - d_r(x - d_l(x))| / tau), 0 where x - d_l falls outside the image. Disparities in
-/// pixels, one row after another; `d_r` sampled with linear interpolation along the row.
-pub fn lr_confidence(d_l: &Pfm, d_r: &Pfm, tau: f64) -> Pfm {
+/// |d_l(x) - d_r(x - d_l(x))| per pixel of the left view, +inf where x - d_l falls outside the image
+/// or d_l is not finite: the left-right check of the SMN's two disparities (the paper's L_lr).
+/// Disparities in pixels, one row after another; `d_r` sampled with linear interpolation along the row.
+pub fn lr_difference(d_l: &Pfm, d_r: &Pfm) -> Vec<f64> {
     let (w, h) = (d_l.w, d_l.h);
-    let mut out = vec![0f32; w * h];
+    let mut out = vec![f64::INFINITY; w * h];
     for y in 0..h {
         let row_r = &d_r.data[y * w..(y + 1) * w];
         for x in 0..w {
@@ -100,7 +101,50 @@ pub fn lr_confidence(d_l: &Pfm, d_r: &Pfm, tau: f64) -> Pfm {
             let x1 = (x0 + 1).min(w - 1);
             let t = xs - x0 as f64;
             let dr = row_r[x0] as f64 * (1.0 - t) + row_r[x1] as f64 * t;
-            out[y * w + x] = (-(dl - dr).abs() / tau).exp() as f32;
+            out[y * w + x] = (dl - dr).abs();
+        }
+    }
+    out
+}
+
+/// Confidence in [0, 1] of the left disparity from its agreement with the right one:
+/// exp(-|d_l(x) - d_r(x - d_l(x))| / tau), 0 where x - d_l falls outside the image (`lr_difference`).
+pub fn lr_confidence(d_l: &Pfm, d_r: &Pfm, tau: f64) -> Pfm {
+    let out = lr_difference(d_l, d_r).iter().map(|&e| (-e / tau).exp() as f32).collect();
+    Pfm::grey(d_l.w, d_l.h, out)
+}
+
+/// Occlusion filling by the left-right check (the classical post-processing of stereo matchers, e.g.
+/// Hirschmueller's SGM): every left pixel whose disparity disagrees with the right one by more than
+/// `max_diff` px, or whose match falls outside the right image (`lr_difference`), takes the lower of
+/// the nearest consistent disparities left and right of it in its row (the background: an occluded
+/// pixel belongs to the farther surface), or the one that exists. A row with no consistent pixel is
+/// left as it is. Disparities in pixels.
+pub fn lr_fill(d_l: &Pfm, d_r: &Pfm, max_diff: f64) -> Pfm {
+    let (w, h) = (d_l.w, d_l.h);
+    let ok: Vec<bool> = lr_difference(d_l, d_r).iter().map(|&e| e <= max_diff).collect();
+    let mut out = d_l.data.clone();
+    let mut from_left = vec![f32::NAN; w];
+    for y in 0..h {
+        let (row, ok) = (&d_l.data[y * w..(y + 1) * w], &ok[y * w..(y + 1) * w]);
+        let mut last = f32::NAN;
+        for x in 0..w {
+            if ok[x] {
+                last = row[x];
+            }
+            from_left[x] = last;
+        }
+        let mut from_right = f32::NAN;
+        for x in (0..w).rev() {
+            if ok[x] {
+                from_right = row[x];
+                continue;
+            }
+            // f32::min returns the other operand where one is NaN; both NaN: no consistent pixel.
+            let fill = from_left[x].min(from_right);
+            if !fill.is_nan() {
+                out[y * w + x] = fill;
+            }
         }
     }
     Pfm::grey(w, h, out)

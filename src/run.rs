@@ -192,7 +192,7 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
             if clamped.is_some_and(|c| c < HEALTHY_CLAMPED) {
                 last_healthy = Some(done);
             }
-            if clamped.is_some_and(|c| c > DEAD_CLAMPED) {
+            if clamped.is_some_and(|c| c > t.rollback_clamped) {
                 let target = (trainer.rollbacks < t.dead_smn_rollbacks)
                     .then(|| last_healthy.and_then(|h| dir.checkpoints().into_iter().rev().find(|(s, _)| *s <= h)))
                     .flatten();
@@ -217,7 +217,7 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
                     bar.set_position(trainer.step);
                     continue;
                 }
-                if !warned_dead {
+                if !warned_dead && clamped.is_some_and(|c| c > DEAD_CLAMPED) {
                     warned_dead = true;
                     tracing::warn!(
                         "step {done}: the SMN's disparities sit at the head's bounds on over 99 % of pixels, where \
@@ -279,7 +279,7 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
     Ok(ckpt)
 }
 
-/// A rollback from a dead SMN (README "Training"), logged at step `done` with `clamped` of its
+/// A rollback from a dead or blown-up SMN (README "Training"), logged at step `done` with `clamped` of its
 /// disparities at the head's bounds: `trainer` restored from checkpoint `ckpt` of step `to`, the
 /// SMN's learning rate halved, the checkpoints after `to` removed (they hold the dying network, and a
 /// resume must not take them), a `rollback` record in `metrics.jsonl` and a warning. The caller
@@ -309,9 +309,10 @@ fn roll_back(
     ];
     metrics.values(to, "rollback", &rec)?;
     tracing::warn!(
-        "step {done}: the SMN's disparities sit at the head's bounds on over 99 % of pixels, where the clamp \
-         passes no gradient: rolled back to step {to} ({}), the SMN's learning rate now x{scale} (rollback {n} \
-         of at most {most})",
+        "step {done}: the SMN's disparities sit at the head's bounds on {:.1} % of pixels (over \
+         train.rollback_clamped), where the clamp passes no gradient: rolled back to step {to} ({}), the SMN's \
+         learning rate now x{scale} (rollback {n} of at most {most})",
+        clamped * 100.0,
         ckpt.display()
     );
     Ok(())
@@ -327,8 +328,8 @@ fn last_healthy_logged(dir: &RunDir, step: u64) -> Option<u64> {
 }
 
 /// The share of the SMN's finest disparities at the head's bounds above which it is dead (no gradient
-/// reaches it again), and under which it is healthy (in runs that learn the share's median is 1-5 %,
-/// single logs up to 26 %).
+/// reaches it again: the warning's), and under which it is healthy (in runs that learn the share's
+/// median is 1-5 %, single logs up to 26 %). The rollback acts above `train.rollback_clamped`.
 const DEAD_CLAMPED: f64 = 0.99;
 const HEALTHY_CLAMPED: f64 = 0.1;
 

@@ -88,6 +88,8 @@ fn bad_values_are_rejected_with_the_key() {
         ("train.stn_every=0", "train.stn_every"),
         ("model.smn_correlation=-1", "model.smn_correlation"),
         ("model.smn_correlation_scale=3", "model.smn_correlation_scale"),
+        ("train.rollback_clamped=0.05", "train.rollback_clamped"),
+        ("train.rollback_clamped=1.5", "train.rollback_clamped"),
     ];
     for (set, needle) in cases {
         let e = format!("{:#}", Config::load(None, NONE, &[set.to_string()]).unwrap_err());

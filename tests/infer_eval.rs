@@ -343,3 +343,59 @@ fn ablate_with_other_rows_adds_to_the_table_of_the_same_folder() {
     // A row name that matches nothing is refused.
     assert!(ablate(&opts(&["no_such_row"])).is_err());
 }
+
+#[test]
+fn eval_lr_fill_scores_the_filled_maps_and_refuses_a_threshold_that_is_no_number_of_pixels() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("pairs");
+    let bin = env!("CARGO_BIN_EXE_xstereo");
+    let run = |args: &[&str]| std::process::Command::new(bin).args(args).output().unwrap();
+    let o = run(&[
+        "simulate",
+        "procedural",
+        "--count",
+        "2",
+        "--size",
+        "64x48",
+        "--seed",
+        "6",
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ckpt = tiny_run(dir.path(), tiny_with(&[]));
+    let json = dir.path().join("filled.json");
+    let o = run(&[
+        "eval",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+        "--lr-fill",
+        "1",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(r["lr_fill_px"].as_f64(), Some(1.0));
+    // Each scene's EPE is that of the model's left disparity filled by `outputs::lr_fill` at 1 px.
+    let model = Model::load(&ckpt, Device::Cpu).unwrap();
+    for s in r["scenes"].as_array().unwrap() {
+        let scene = data.join(s[0].as_str().unwrap());
+        let read = |f: &str| xstereo::io::read_image(&scene.join(f)).unwrap();
+        let (l, rt) = (read("left.png"), read("right.png"));
+        let (d_l, d_r) = model.disparity_lr(&l, &rt).unwrap();
+        let filled = xstereo::outputs::lr_fill(&d_l, &d_r, 1.0);
+        let gt = read_pfm(&scene.join("disp.pfm")).unwrap();
+        let want = xstereo::eval::dense_metrics(&filled.data, &gt.data).epe;
+        let got = s[1]["epe"].as_f64().unwrap();
+        assert!((got - want).abs() < 1e-4, "{}: EPE {got} against {want}", s[0]);
+    }
+    for bad in ["0", "-1", "nan", "px"] {
+        let o =
+            run(&["eval", "--checkpoint", ckpt.to_str().unwrap(), "--data", data.to_str().unwrap(), "--lr-fill", bad]);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && e.contains("--lr-fill") && e.contains("pixels"), "{bad}: {e}");
+    }
+}

@@ -1,5 +1,5 @@
 //! The outputs stereo users feed disparity into: depth against its formula, Middlebury calibration,
-//! the left-right confidence, KITTI's PNG both ways and as ground truth with the D1 metric, the PLY
+//! the left-right confidence and occlusion filling, KITTI's PNG both ways and as ground truth with the D1 metric, the PLY
 //! point cloud, and the curves' smoothing; then `infer` writing them all from a tiny checkpoint.
 
 mod common;
@@ -8,7 +8,8 @@ use std::path::Path;
 use xstereo::eval::dense_metrics;
 use xstereo::io::{read_pfm, write_png, Image, Pfm};
 use xstereo::outputs::{
-    depth, depth_png_values, kitti_values, lr_confidence, mask_below, read_kitti_png, write_kitti_png, write_ply, Calib,
+    depth, depth_png_values, kitti_values, lr_confidence, lr_fill, mask_below, read_kitti_png, write_kitti_png,
+    write_ply, Calib,
 };
 
 fn calib(focal: f64, baseline: f64, doffs: f64) -> Calib {
@@ -71,6 +72,49 @@ fn confidence_is_one_where_left_and_right_agree_and_low_where_they_do_not() {
     assert!((c.data[w + 13] - 1.0).abs() < 1e-6);
     let masked = mask_below(&d_l, &c, 0.5);
     assert!(masked.data[w + 9].is_nan() && masked.data[w + 13] == 3.0 && masked.data[w].is_nan());
+}
+
+/// One row of a scene with known geometry: background at 2 px, a foreground object at 6 px over left
+/// columns 20..30. The right view sees the object at 14..24; the background left of it in the left view,
+/// columns 16..20, is hidden behind the object in the right view (occluded), and columns 0..2 match
+/// left of the right image (out of view).
+fn occlusion_row(w: usize) -> (Vec<f32>, Vec<f32>) {
+    let d_l: Vec<f32> = (0..w).map(|x| if (20..30).contains(&x) { 6.0 } else { 2.0 }).collect();
+    let d_r: Vec<f32> = (0..w).map(|x| if (14..24).contains(&x) { 6.0 } else { 2.0 }).collect();
+    (d_l, d_r)
+}
+
+#[test]
+fn lr_fill_gives_occluded_and_out_of_view_pixels_the_background_and_keeps_consistent_ones() {
+    let (w, h) = (40usize, 3usize);
+    let (true_l, row_r) = occlusion_row(w);
+    // A matcher's typical errors: the object fattened over the occluded background (16..20 at 6 px) and
+    // the out-of-view columns at a wrong 0.5 px.
+    let mut row_l = true_l.clone();
+    row_l[16..20].fill(6.0);
+    row_l[0] = 0.5;
+    row_l[1] = 0.5;
+    let d_l = Pfm::grey(w, h, row_l.repeat(h));
+    let d_r = Pfm::grey(w, h, row_r.repeat(h));
+    let f = lr_fill(&d_l, &d_r, 1.0);
+    for y in 0..h {
+        for x in 0..w {
+            let (got, want) = (f.data[y * w + x], true_l[x]);
+            assert_eq!(got, want, "pixel ({x},{y}): {got} against the truth {want} (input {})", row_l[x]);
+        }
+    }
+    // A consistent map is its own fill, and a looser threshold leaves more pixels alone: at 5 px the
+    // fattened pixels (4 px off) and column 1 (1.5 px off) stay; column 0, out of view whatever the
+    // threshold, takes its nearest consistent neighbour, column 1.
+    let ok = Pfm::grey(w, h, true_l.repeat(h));
+    let kept = lr_fill(&ok, &d_r, 1.0);
+    assert_eq!(kept.data[2..w].to_vec(), true_l[2..w].to_vec());
+    let loose = lr_fill(&d_l, &d_r, 5.0);
+    assert_eq!(loose.data[17], 6.0);
+    assert_eq!((loose.data[0], loose.data[1]), (0.5, 0.5));
+    // A row with no consistent pixel is left as it is (here the right view disagrees everywhere).
+    let none = lr_fill(&d_l, &Pfm::grey(w, h, vec![40.0; w * h]), 1.0);
+    assert_eq!(none.data, d_l.data);
 }
 
 #[test]
@@ -176,6 +220,28 @@ fn infer_writes_depth_confidence_kitti_a_point_cloud_and_the_fake_nir() {
     }
     let k = read_kitti_png(&o("k.png")).unwrap();
     assert!(k.data.iter().zip(&d.data).all(|(a, b)| !a.is_finite() || (a - b).abs() <= 1.0 / 256.0 + 1e-6));
+    // Occlusion filling keeps every consistent pixel and gives the others a consistent pixel's value of
+    // their row (or leaves them, in a row with none).
+    let out = std::process::Command::new(bin)
+        .args(["infer", l.to_str().unwrap(), r.to_str().unwrap(), "-o", o("f.pfm").to_str().unwrap()])
+        .args(["--checkpoint", run.to_str().unwrap(), "--lr-fill", "1"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let filled = read_pfm(&o("f.pfm")).unwrap();
+    let (w, edge) = (d.w, (-1.0f32).exp());
+    for y in 0..d.h {
+        let row = y * w..(y + 1) * w;
+        let consistent: Vec<f32> = row.clone().filter(|&i| c.data[i] >= edge * 0.999).map(|i| d.data[i]).collect();
+        for i in row {
+            let (raw, got) = (d.data[i], filled.data[i]);
+            if c.data[i] > edge * 1.001 {
+                assert_eq!(got, raw, "consistent pixel {i} changed");
+            } else if c.data[i] < edge * 0.999 {
+                assert!(got == raw || consistent.contains(&got), "pixel {i}: {got} is no consistent value of its row");
+            }
+        }
+    }
     // Depth without calibration is refused with a clear message.
     let out = std::process::Command::new(bin)
         .args(["infer", l.to_str().unwrap(), r.to_str().unwrap(), "-o", o("d2.pfm").to_str().unwrap()])

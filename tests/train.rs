@@ -479,6 +479,96 @@ fn a_dead_smn_is_rolled_back_to_its_last_healthy_checkpoint_with_half_the_learni
     }
 }
 
+fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &to.join(e.file_name()));
+        } else {
+            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+        }
+    }
+}
+
+/// The finest prediction layer's right-view channel outputs -1000: half of the finest disparities (all
+/// of the right view's) sit at the head's lower bound, the left's are untouched: a blow-up that leaves
+/// the SMN short of dead.
+fn half_kill_the_head(n: &Networks) {
+    tch::no_grad(|| {
+        for (name, v) in n.smn_vs.variables() {
+            if name == "smn.pr1.bias" || name == "smn.pr1.weight" {
+                let fill = if name.ends_with("bias") { -1000.0 } else { 0.0 };
+                let _ = v.narrow(0, 1, 1).fill_(fill);
+            }
+        }
+    });
+}
+
+#[test]
+fn a_blow_up_short_of_death_rolls_back_only_over_train_rollback_clamped() {
+    let dir = tempfile::tempdir().unwrap();
+    let sets = ["train.iterations=6", "train.warmup_iterations=0", "train.checkpoint_every=2", "train.log_every=1"];
+    let cfg_at = |extra: &[&str]| tiny_with(&[&sets[..], extra].concat());
+    let opts = |cfg: xstereo::config::Config, run: &std::path::Path, resume: bool, max_steps: Option<u64>| {
+        xstereo::run::TrainOptions {
+            cfg,
+            run_dir: run.to_path_buf(),
+            resume,
+            overwrite: false,
+            device: Device::Cpu,
+            seed: 7,
+            quiet: true,
+            max_steps,
+            init: None,
+        }
+    };
+    let records = |run: &std::path::Path| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(run.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    // Four steps; the step-4 checkpoint's head half killed, and the log rewritten as healthy at steps 1-2.
+    let run = dir.path().join("run");
+    let cfg = cfg_at(&[]);
+    xstereo::run::train(opts(cfg.clone(), &run, false, Some(4))).unwrap();
+    let mut t = Trainer::new(&cfg, Device::Cpu, 7);
+    t.restore(&checkpoint::step_dir(&run, 4)).unwrap();
+    half_kill_the_head(&t.nets);
+    t.save(&run, 0).unwrap();
+    let healthy: Vec<String> = records(&run)
+        .into_iter()
+        .map(|mut r| {
+            if r.get("smn_clamped").is_some() {
+                r["smn_clamped"] = serde_json::json!(if r["step"].as_u64().unwrap() <= 2 { 0.02 } else { 0.3 });
+            }
+            r.to_string()
+        })
+        .collect();
+    std::fs::write(run.join("metrics.jsonl"), healthy.join("\n") + "\n").unwrap();
+    let (kept, rolled) = (dir.path().join("kept"), dir.path().join("rolled"));
+    copy_dir(&run, &kept);
+    copy_dir(&run, &rolled);
+    // With the default (0.99, a dead SMN only) the run goes on through the blow-up.
+    xstereo::run::train(opts(cfg_at(&[]), &kept, true, None)).unwrap();
+    let all = records(&kept);
+    assert!(all.iter().all(|r| r["kind"] != "rollback"), "{all:?}");
+    let share =
+        all.iter().find(|r| r["step"] == 5 && r.get("smn_clamped").is_some()).unwrap()["smn_clamped"].as_f64().unwrap();
+    assert!((0.5..0.99).contains(&share), "half of the disparities at the bounds and more: {share}");
+    // At 0.4 the same run goes back to step 2 (healthy), once, with half the SMN's rate.
+    xstereo::run::train(opts(cfg_at(&["train.rollback_clamped=0.4"]), &rolled, true, None)).unwrap();
+    let all = records(&rolled);
+    let rollbacks: Vec<&serde_json::Value> = all.iter().filter(|r| r["kind"] == "rollback").collect();
+    assert_eq!(rollbacks.len(), 1, "{all:?}");
+    assert_eq!((rollbacks[0]["step"].as_u64(), rollbacks[0]["from_step"].as_f64()), (Some(2), Some(5.0)));
+    assert_eq!(rollbacks[0]["smn_lr_scale"], 0.5);
+    let state = checkpoint::read_state(&checkpoint::step_dir(&rolled, 6)).unwrap();
+    assert_eq!((state.step, state.rollbacks, state.smn_lr_scale), (6, 1, 0.5));
+}
+
 #[test]
 fn the_curves_leave_out_what_a_rollback_superseded_and_mark_its_step() {
     let text = [
