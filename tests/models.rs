@@ -82,8 +82,11 @@ fn the_correlation_is_the_channel_mean_of_products_at_each_displacement() {
             }
         }
     }
-    // right(x) = left(x + 3): the match of left x is right x - 3, so the cost peaks at d = 3.
+    // right(x) = left(x + 3): the match of left x is right x - 3, so the cost peaks at d = 3. Each
+    // position's features have unit norm, so by Cauchy-Schwarz the product with itself is the largest
+    // whatever the random draw (other tests draw from the same global generator in parallel).
     let wide = Tensor::randn([1, 16, 4, 20], (Kind::Double, Device::Cpu));
+    let wide = &wide / wide.square().sum_dim_intlist(1, true, Kind::Double).sqrt();
     let (left, right) = (wide.narrow(3, 0, 16), wide.narrow(3, 3, 16));
     let best = correlation(&left, &right, 6).narrow(3, 6, 10).argmax(1, false);
     assert_eq!(best.eq(3).all().int64_value(&[]), 1, "argmax over displacements: {best}");
