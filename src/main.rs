@@ -630,7 +630,7 @@ fn eval_cmd(g: &Global, a: EvalArgs) -> Result<()> {
     }
     let model = infer::Model::load(&a.checkpoint, device_of(g)?)?;
     let root = &a.data;
-    let value = match a.format {
+    let mut value = match a.format {
         EvalFormat::Aligned => {
             // Translation quality on pixel-aligned RGB/NIR pairs (<key>_rgb.*, <key>_nir.*).
             let rows = xstereo::validate::aligned_report(&model.nets, &model.cfg, model.device, root, usize::MAX)?;
@@ -658,7 +658,6 @@ fn eval_cmd(g: &Global, a: EvalArgs) -> Result<()> {
             serde_json::to_value(&r)?
         }
     };
-    let mut value = value;
     if let (Some(px), Some(obj)) = (a.lr_fill, value.as_object_mut()) {
         obj.insert("lr_fill_px".into(), serde_json::json!(px));
     }

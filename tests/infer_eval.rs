@@ -231,26 +231,26 @@ fn constant_epe(gt: &Pfm, c: f64) -> f64 {
     finite.iter().map(|g| (c - g).abs()).sum::<f64>() / finite.len() as f64
 }
 
+/// Two procedural 64x48 pairs of `seed` (`xstereo simulate procedural`) in `dir/pairs`, and a tiny
+/// trained run in `dir`: the data and checkpoint of the `eval` tests.
+fn pairs_and_tiny_run(dir: &std::path::Path, seed: u64) -> (std::path::PathBuf, std::path::PathBuf) {
+    let data = dir.join("pairs");
+    let seed = seed.to_string();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_xstereo"))
+        .args(["simulate", "procedural", "--count", "2", "--size", "64x48", "--seed", &seed, "--out"])
+        .arg(&data)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    (data, tiny_run(dir, tiny_with(&[])))
+}
+
 #[test]
 fn eval_constant_scores_the_two_reference_constants_and_refuses_what_it_cannot() {
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("pairs");
     let bin = env!("CARGO_BIN_EXE_xstereo");
     let run = |args: &[&str]| std::process::Command::new(bin).args(args).output().unwrap();
-    let o = run(&[
-        "simulate",
-        "procedural",
-        "--count",
-        "2",
-        "--size",
-        "64x48",
-        "--seed",
-        "5",
-        "--out",
-        data.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let ckpt = tiny_run(dir.path(), tiny_with(&[]));
+    let (data, ckpt) = pairs_and_tiny_run(dir.path(), 5);
     let eta = Model::load(&ckpt, Device::Cpu).unwrap().cfg.model.eta;
     for (kind, value) in [("oracle", None), ("untrained", Some(eta * 64.0))] {
         let json = dir.path().join(format!("{kind}.json"));
@@ -347,23 +347,9 @@ fn ablate_with_other_rows_adds_to_the_table_of_the_same_folder() {
 #[test]
 fn eval_lr_fill_scores_the_filled_maps_and_refuses_a_threshold_that_is_no_number_of_pixels() {
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("pairs");
     let bin = env!("CARGO_BIN_EXE_xstereo");
     let run = |args: &[&str]| std::process::Command::new(bin).args(args).output().unwrap();
-    let o = run(&[
-        "simulate",
-        "procedural",
-        "--count",
-        "2",
-        "--size",
-        "64x48",
-        "--seed",
-        "6",
-        "--out",
-        data.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let ckpt = tiny_run(dir.path(), tiny_with(&[]));
+    let (data, ckpt) = pairs_and_tiny_run(dir.path(), 6);
     let json = dir.path().join("filled.json");
     let o = run(&[
         "eval",

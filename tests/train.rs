@@ -5,11 +5,13 @@
 mod common;
 use common::{max_abs_diff, tiny_run, tiny_with};
 use std::collections::HashMap;
+use std::path::Path;
 use tch::nn::Module;
 use tch::{nn, Device, Tensor};
 use xstereo::checkpoint;
 use xstereo::losses::{l1, lsgan_g};
 use xstereo::models::Networks;
+use xstereo::run::TrainOptions;
 use xstereo::train::{StepReport, Trainer};
 
 fn snapshot(vs: &nn::VarStore) -> HashMap<String, Tensor> {
@@ -409,6 +411,53 @@ fn the_cosine_schedule_lowers_the_smn_rate_by_its_formula_and_leaves_the_gan_rat
     assert_eq!(rates(&["train.smn_lr=4e-4"]), vec![base; 3], "the constant schedule keeps smn_lr");
 }
 
+/// `run::train`'s options for the rollback tests: `cfg` on the CPU, seed 7, quiet.
+fn rollback_opts(cfg: &xstereo::config::Config, run: &Path, resume: bool, max_steps: Option<u64>) -> TrainOptions {
+    TrainOptions {
+        cfg: cfg.clone(),
+        run_dir: run.to_path_buf(),
+        resume,
+        overwrite: false,
+        device: Device::Cpu,
+        seed: 7,
+        quiet: true,
+        max_steps,
+        init: None,
+    }
+}
+
+/// The records of a run's `metrics.jsonl`.
+fn metrics_records(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// Trains `cfg` for four steps into `run` (checkpoints every 2), damages the step-4 checkpoint's head
+/// with `damage`, and rewrites the logged shares at the head's bounds (a fresh tiny head has about half
+/// of its disparities there, so its own shares are rewritten): healthy (0.02) at steps 1-2, `later` at
+/// 3-4. Returns the trainer restored from step 4 (its optimisers as there).
+fn damaged_after_step_4(cfg: &xstereo::config::Config, run: &Path, damage: impl Fn(&Networks), later: f64) -> Trainer {
+    xstereo::run::train(rollback_opts(cfg, run, false, Some(4))).unwrap();
+    let mut t = Trainer::new(cfg, Device::Cpu, 7);
+    t.restore(&checkpoint::step_dir(run, 4)).unwrap();
+    damage(&t.nets);
+    t.save(run, 0).unwrap();
+    let rewritten: Vec<String> = metrics_records(run)
+        .into_iter()
+        .map(|mut r| {
+            if r.get("smn_clamped").is_some() {
+                r["smn_clamped"] = serde_json::json!(if r["step"].as_u64().unwrap() <= 2 { 0.02 } else { later });
+            }
+            r.to_string()
+        })
+        .collect();
+    std::fs::write(run.join("metrics.jsonl"), rewritten.join("\n") + "\n").unwrap();
+    t
+}
+
 #[test]
 fn a_dead_smn_is_rolled_back_to_its_last_healthy_checkpoint_with_half_the_learning_rate() {
     let dir = tempfile::tempdir().unwrap();
@@ -420,46 +469,14 @@ fn a_dead_smn_is_rolled_back_to_its_last_healthy_checkpoint_with_half_the_learni
         "train.keep_checkpoints=3",
         "train.log_every=1",
     ]);
-    let opts = |resume: bool, max_steps: Option<u64>| xstereo::run::TrainOptions {
-        cfg: cfg.clone(),
-        run_dir: run.clone(),
-        resume,
-        overwrite: false,
-        device: Device::Cpu,
-        seed: 7,
-        quiet: true,
-        max_steps,
-        init: None,
-    };
-    let records = || -> Vec<serde_json::Value> {
-        std::fs::read_to_string(run.join("metrics.jsonl"))
-            .unwrap()
-            .lines()
-            .map(|l| serde_json::from_str(l).unwrap())
-            .collect()
-    };
-    xstereo::run::train(opts(false, Some(4))).unwrap();
+    let records = || metrics_records(&run);
+    // The SMN dies between the checkpoints of steps 2 and 4: the step-4 checkpoint holds a dead head,
+    // and the log is that of such a run: healthy at steps 1-2, dying at 3-4 (neither healthy nor dead
+    // yet).
+    let t = damaged_after_step_4(&cfg, &run, kill_the_head, 0.5);
     assert_eq!(records().iter().filter(|r| r.get("smn_clamped").is_some()).count(), 4);
-    // The SMN dies between the checkpoints of steps 2 and 4: the step-4 checkpoint holds a dead head.
-    let step4 = checkpoint::step_dir(&run, 4);
-    let mut t = Trainer::new(&cfg, Device::Cpu, 7);
-    t.restore(&step4).unwrap();
-    kill_the_head(&t.nets);
-    t.save(&run, 0).unwrap();
-    // The log of such a run (a fresh tiny head has about half its disparities at the bounds, so its
-    // own shares are rewritten): healthy at steps 1-2, dying at 3-4 (neither healthy nor dead yet).
-    let dying: Vec<String> = records()
-        .into_iter()
-        .map(|mut r| {
-            if r.get("smn_clamped").is_some() {
-                r["smn_clamped"] = serde_json::json!(if r["step"].as_u64().unwrap() <= 2 { 0.02 } else { 0.5 });
-            }
-            r.to_string()
-        })
-        .collect();
-    std::fs::write(run.join("metrics.jsonl"), dying.join("\n") + "\n").unwrap();
     // Resumed, the first iteration finds the SMN dead and goes back to step 2 with half the rate.
-    xstereo::run::train(opts(true, None)).unwrap();
+    xstereo::run::train(rollback_opts(&cfg, &run, true, None)).unwrap();
     let all = records();
     let rollbacks: Vec<&serde_json::Value> = all.iter().filter(|r| r["kind"] == "rollback").collect();
     assert_eq!(rollbacks.len(), 1, "{all:?}");
@@ -479,7 +496,7 @@ fn a_dead_smn_is_rolled_back_to_its_last_healthy_checkpoint_with_half_the_learni
     }
 }
 
-fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
+fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();
     for e in std::fs::read_dir(from).unwrap() {
         let e = e.unwrap();
@@ -491,15 +508,13 @@ fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
     }
 }
 
-/// The finest prediction layer's right-view channel outputs -1000: half of the finest disparities (all
-/// of the right view's) sit at the head's lower bound, the left's are untouched: a blow-up that leaves
-/// the SMN short of dead.
-fn half_kill_the_head(n: &Networks) {
+/// The finest prediction layer's channel `ch` (0: the left view's disparity, 1: the right's) outputs
+/// `raw` everywhere (zero weights, bias `raw`), so the disparity there is clamp(eta * raw, 0, 1).
+fn set_finest_channel(n: &Networks, ch: i64, raw: f64) {
     tch::no_grad(|| {
         for (name, v) in n.smn_vs.variables() {
             if name == "smn.pr1.bias" || name == "smn.pr1.weight" {
-                let fill = if name.ends_with("bias") { -1000.0 } else { 0.0 };
-                let _ = v.narrow(0, 1, 1).fill_(fill);
+                let _ = v.narrow(0, ch, 1).fill_(if name.ends_with("bias") { raw } else { 0.0 });
             }
         }
     });
@@ -510,57 +525,36 @@ fn a_blow_up_short_of_death_rolls_back_only_over_train_rollback_clamped() {
     let dir = tempfile::tempdir().unwrap();
     let sets = ["train.iterations=6", "train.warmup_iterations=0", "train.checkpoint_every=2", "train.log_every=1"];
     let cfg_at = |extra: &[&str]| tiny_with(&[&sets[..], extra].concat());
-    let opts = |cfg: xstereo::config::Config, run: &std::path::Path, resume: bool, max_steps: Option<u64>| {
-        xstereo::run::TrainOptions {
-            cfg,
-            run_dir: run.to_path_buf(),
-            resume,
-            overwrite: false,
-            device: Device::Cpu,
-            seed: 7,
-            quiet: true,
-            max_steps,
-            init: None,
-        }
-    };
-    let records = |run: &std::path::Path| -> Vec<serde_json::Value> {
-        std::fs::read_to_string(run.join("metrics.jsonl"))
-            .unwrap()
-            .lines()
-            .map(|l| serde_json::from_str(l).unwrap())
-            .collect()
-    };
-    // Four steps; the step-4 checkpoint's head half killed, and the log rewritten as healthy at steps 1-2.
+    // A tiny head's own share at the bounds varies with the threads (0.2 to 0.96 seen), so the head is
+    // set by hand: at step 2 healthy (both disparities at half the width, none at the bounds), at step
+    // 4 blown up short of death (the left's in range, all of the right's at the lower bound: half of
+    // the finest disparities), and the log rewritten as healthy at steps 1-2.
     let run = dir.path().join("run");
     let cfg = cfg_at(&[]);
-    xstereo::run::train(opts(cfg.clone(), &run, false, Some(4))).unwrap();
+    let mid = 0.5 / cfg.model.eta;
+    let blown_up = |n: &Networks| {
+        set_finest_channel(n, 0, mid);
+        set_finest_channel(n, 1, -1000.0);
+    };
+    damaged_after_step_4(&cfg, &run, blown_up, 0.3);
     let mut t = Trainer::new(&cfg, Device::Cpu, 7);
-    t.restore(&checkpoint::step_dir(&run, 4)).unwrap();
-    half_kill_the_head(&t.nets);
+    t.restore(&checkpoint::step_dir(&run, 2)).unwrap();
+    set_finest_channel(&t.nets, 0, mid);
+    set_finest_channel(&t.nets, 1, mid);
     t.save(&run, 0).unwrap();
-    let healthy: Vec<String> = records(&run)
-        .into_iter()
-        .map(|mut r| {
-            if r.get("smn_clamped").is_some() {
-                r["smn_clamped"] = serde_json::json!(if r["step"].as_u64().unwrap() <= 2 { 0.02 } else { 0.3 });
-            }
-            r.to_string()
-        })
-        .collect();
-    std::fs::write(run.join("metrics.jsonl"), healthy.join("\n") + "\n").unwrap();
     let (kept, rolled) = (dir.path().join("kept"), dir.path().join("rolled"));
     copy_dir(&run, &kept);
     copy_dir(&run, &rolled);
     // With the default (0.99, a dead SMN only) the run goes on through the blow-up.
-    xstereo::run::train(opts(cfg_at(&[]), &kept, true, None)).unwrap();
-    let all = records(&kept);
+    xstereo::run::train(rollback_opts(&cfg, &kept, true, None)).unwrap();
+    let all = metrics_records(&kept);
     assert!(all.iter().all(|r| r["kind"] != "rollback"), "{all:?}");
     let share =
         all.iter().find(|r| r["step"] == 5 && r.get("smn_clamped").is_some()).unwrap()["smn_clamped"].as_f64().unwrap();
-    assert!((0.5..0.99).contains(&share), "half of the disparities at the bounds and more: {share}");
+    assert!((0.5..0.6).contains(&share), "half of the disparities at the bounds, the left's in range: {share}");
     // At 0.4 the same run goes back to step 2 (healthy), once, with half the SMN's rate.
-    xstereo::run::train(opts(cfg_at(&["train.rollback_clamped=0.4"]), &rolled, true, None)).unwrap();
-    let all = records(&rolled);
+    xstereo::run::train(rollback_opts(&cfg_at(&["train.rollback_clamped=0.4"]), &rolled, true, None)).unwrap();
+    let all = metrics_records(&rolled);
     let rollbacks: Vec<&serde_json::Value> = all.iter().filter(|r| r["kind"] == "rollback").collect();
     assert_eq!(rollbacks.len(), 1, "{all:?}");
     assert_eq!((rollbacks[0]["step"].as_u64(), rollbacks[0]["from_step"].as_f64()), (Some(2), Some(5.0)));
