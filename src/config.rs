@@ -196,6 +196,8 @@ pub struct LossConfig {
     pub lambda_d: f64,
     pub alpha_ap: f64,
     pub alpha_ds: f64,
+    /// gamma of the smoothness's edge weight exp(-gamma |dI|) (1: monodepth's, the paper's).
+    pub smooth_gamma: f64,
     pub alpha_lr: f64,
     pub alpha_aux: f64,
     /// Weight of SSIM against L1 in the appearance term (alpha).
@@ -239,6 +241,7 @@ impl Default for LossConfig {
             lambda_d: 1.0,
             alpha_ap: 1.0,
             alpha_ds: 0.2,
+            smooth_gamma: 1.0,
             alpha_lr: 0.1,
             alpha_aux: 20.0,
             ssim_alpha: 0.9,
@@ -470,6 +473,9 @@ impl Config {
         }
         if self.loss.ssim_window < 1 || self.loss.ssim_window % 2 == 0 {
             bail!("config: loss.ssim_window = {}: must be odd and positive", self.loss.ssim_window);
+        }
+        if !(self.loss.smooth_gamma >= 0.0 && self.loss.smooth_gamma <= 100.0) {
+            bail!("config: loss.smooth_gamma = {}: must be in [0, 100] (1: monodepth's)", self.loss.smooth_gamma);
         }
         if self.loss.aux_lowpass < 1 {
             bail!("config: loss.aux_lowpass = {}: must be at least 1 (1: full resolution)", self.loss.aux_lowpass);

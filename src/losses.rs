@@ -55,13 +55,15 @@ pub fn appearance(img: &Tensor, rebuilt: &Tensor, mask: &Tensor, alpha: f64, win
     masked_mean(&per_pixel, mask)
 }
 
-/// Edge-aware smoothness |dx d| exp(-|dx I|) + |dy d| exp(-|dy I|), image gradient averaged over colour.
-pub fn smoothness(disp: &Tensor, img: &Tensor) -> Tensor {
+/// Edge-aware smoothness |dx d| exp(-gamma |dx I|) + |dy d| exp(-gamma |dy I|), the image gradient
+/// averaged over colour. gamma = 1 is monodepth's (and the paper's) weight; a larger gamma lets the
+/// disparity jump more freely at image edges and holds it flatter inside plain regions.
+pub fn smoothness(disp: &Tensor, img: &Tensor, gamma: f64) -> Tensor {
     let (h, w) = (disp.size()[2], disp.size()[3]);
     let dx = |t: &Tensor| t.narrow(3, 0, w - 1) - t.narrow(3, 1, w - 1);
     let dy = |t: &Tensor| t.narrow(2, 0, h - 1) - t.narrow(2, 1, h - 1);
-    let wx = (-dx(img).abs().mean_dim(1, true, Kind::Float)).exp();
-    let wy = (-dy(img).abs().mean_dim(1, true, Kind::Float)).exp();
+    let wx = (dx(img).abs().mean_dim(1, true, Kind::Float) * -gamma).exp();
+    let wy = (dy(img).abs().mean_dim(1, true, Kind::Float) * -gamma).exp();
     (dx(disp).abs() * wx).mean(Kind::Float) + (dy(disp).abs() * wy).mean(Kind::Float)
 }
 
@@ -73,11 +75,14 @@ pub fn lr_consistency(d_l: &Tensor, d_r: &Tensor) -> (Tensor, Tensor) {
     (l1(d_l, &d_r_at_l), l1(d_r, &d_l_at_r))
 }
 
-/// Weights of the SMN loss (alpha_ap, alpha_ds, alpha_lr), SSIM's alpha and window, and scales used.
+/// Weights of the SMN loss (alpha_ap, alpha_ds, alpha_lr), the smoothness's edge factor, SSIM's alpha
+/// and window, and scales used.
 #[derive(Debug, Clone, Copy)]
 pub struct SmnWeights {
     pub alpha_ap: f64,
     pub alpha_ds: f64,
+    /// gamma of the smoothness's edge weight exp(-gamma |dI|) (1: monodepth's).
+    pub smooth_gamma: f64,
     pub alpha_lr: f64,
     pub ssim_alpha: f64,
     pub window: i64,
@@ -92,6 +97,7 @@ impl From<&crate::config::LossConfig> for SmnWeights {
         SmnWeights {
             alpha_ap: l.alpha_ap,
             alpha_ds: l.alpha_ds,
+            smooth_gamma: l.smooth_gamma,
             alpha_lr: l.alpha_lr,
             ssim_alpha: l.ssim_alpha,
             window: l.ssim_window,
@@ -136,7 +142,7 @@ pub fn smn_loss(disp: &Disparities, sup_l: &Tensor, sup_r: &Tensor, wt: &SmnWeig
             + appearance(&ap_l, &rec_l, &mask_l, wt.ssim_alpha, wt.window)
             + appearance(&ap_r, &rec_r, &mask_r, wt.ssim_alpha, wt.window);
         let scale_div = 2f64.powi(s as i32);
-        ds = ds + (smoothness(&d_l, &img_l) + smoothness(&d_r, &img_r)) / scale_div;
+        ds = ds + (smoothness(&d_l, &img_l, wt.smooth_gamma) + smoothness(&d_r, &img_r, wt.smooth_gamma)) / scale_div;
         let (lr_l, lr_r) = lr_consistency(&d_l, &d_r);
         lr = lr + lr_l + lr_r;
     }

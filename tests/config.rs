@@ -90,6 +90,8 @@ fn bad_values_are_rejected_with_the_key() {
         ("model.smn_correlation_scale=3", "model.smn_correlation_scale"),
         ("train.rollback_clamped=0.05", "train.rollback_clamped"),
         ("train.rollback_clamped=1.5", "train.rollback_clamped"),
+        ("loss.smooth_gamma=-1", "loss.smooth_gamma"),
+        ("loss.smooth_gamma=nan", "loss.smooth_gamma"),
     ];
     for (set, needle) in cases {
         let e = format!("{:#}", Config::load(None, NONE, &[set.to_string()]).unwrap_err());

@@ -116,12 +116,28 @@ fn masked_pixels_do_not_count() {
 fn smoothness_of_a_constant_disparity_is_zero() {
     let img = Tensor::rand([1, 3, 8, 8], CPU);
     let d = Tensor::full([1, 1, 8, 8], 0.1, CPU);
-    assert_eq!(smoothness(&d, &img).double_value(&[]), 0.0);
+    assert_eq!(smoothness(&d, &img, 1.0).double_value(&[]), 0.0);
     // A step in disparity costs exp(-|dI|): on a flat image, the step size times edges over pixels.
     let flat = Tensor::zeros([1, 1, 4, 5], CPU);
     let step = Tensor::cat(&[Tensor::zeros([1, 1, 4, 2], CPU), Tensor::ones([1, 1, 4, 3], CPU)], 3);
-    let v = smoothness(&step, &flat).double_value(&[]);
+    let v = smoothness(&step, &flat, 1.0).double_value(&[]);
     assert!((v - 4.0 / 16.0).abs() < 1e-6, "one unit step per row over 4x4 horizontal differences: {v}");
+}
+
+#[test]
+fn the_smoothness_gamma_discounts_image_edges_and_not_plain_regions() {
+    // A disparity step where the image steps by 0.5 costs exp(-0.5 gamma) per edge pixel.
+    let edge = Tensor::cat(&[Tensor::zeros([1, 1, 4, 2], CPU), Tensor::full([1, 1, 4, 3], 0.5, CPU)], 3);
+    let step = Tensor::cat(&[Tensor::zeros([1, 1, 4, 2], CPU), Tensor::ones([1, 1, 4, 3], CPU)], 3);
+    for gamma in [0.0, 1.0, 10.0] {
+        let v = smoothness(&step, &edge, gamma).double_value(&[]);
+        let expect = 4.0 * (-0.5 * gamma).exp() / 16.0;
+        assert!((v - expect).abs() < 1e-6, "gamma {gamma}: {v} against {expect}");
+    }
+    // On a plain image the weight is 1 whatever gamma.
+    let flat = Tensor::zeros([1, 1, 4, 5], CPU);
+    let plain = |g: f64| smoothness(&step, &flat, g).double_value(&[]);
+    assert!((plain(10.0) - plain(1.0)).abs() < 1e-7);
 }
 
 #[test]
