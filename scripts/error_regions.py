@@ -7,7 +7,12 @@ camera does not see it), `near edge` (within 3 px of a jump of the true disparit
 `rest`. Tells whether errors sit where a self-supervised photometric loss has no signal (the first
 two), at object boundaries, or on plain surfaces.
 
-Usage: scripts/error_regions.py SCENES PRED
+With `--nir-texture`, `rest` is split by how much texture the left view has in NIR (the standard
+deviation of <scene>/left_nir.png over 7x7 pixels, which procedural scenes have): `plain, flat in NIR`
+(under 0.02 on [0, 1]) and `plain, textured in NIR`. For the right NIR view, whose texture at the
+match is the left NIR's, this says whether the errors sit where the NIR has little to match (E76).
+
+Usage: scripts/error_regions.py [--nir-texture] SCENES PRED
   SCENES: folders <scene>/disp.pfm (e.g. `xstereo simulate procedural --out SCENES`)
   PRED:   <scene>.pfm per scene (e.g. `xstereo infer --folder SCENES --out-dir PRED`)
 Needs numpy and OpenCV, as scripts/sgbm.py, whose PFM reader it uses (the venv scripts/sgbm_venv.sh
@@ -40,10 +45,28 @@ def regions(g):
     return {"out of view": out_of_view, "occluded": occluded, "near edge": edge, "rest": rest}
 
 
+FLAT_NIR = 0.02  # local standard deviation of the left NIR (7x7, on [0, 1]) under which a plain pixel counts as flat
+
+
+def nir_texture(path):
+    """The left NIR image's local standard deviation over 7x7 pixels, on [0, 1]."""
+    import cv2
+
+    n = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
+    if n is None:
+        sys.exit(f"{path}: missing or unreadable (--nir-texture needs each scene's left_nir.png)")
+    n = n.astype(np.float64) / 255.0
+    m = cv2.blur(n, (7, 7))
+    return np.sqrt(np.maximum(cv2.blur(n * n, (7, 7)) - m * m, 0.0))
+
+
 def main():
-    if len(sys.argv) != 3:
+    args = sys.argv[1:]
+    split_nir = "--nir-texture" in args
+    args = [a for a in args if a != "--nir-texture"]
+    if len(args) != 2:
         sys.exit(__doc__)
-    scenes, pred = sys.argv[1], sys.argv[2]
+    scenes, pred = args
     totals = {}
     count = 0
     for name in sorted(os.listdir(scenes)):
@@ -57,7 +80,15 @@ def main():
             sys.exit(f"{p}: size {d.shape[1]}x{d.shape[0]}, ground truth {g.shape[1]}x{g.shape[0]}")
         err = np.abs(d - g)
         bad = err > 3
-        for k, m in regions(g).items():
+        rg = regions(g)
+        if split_nir:
+            rest = rg.pop("rest")
+            flat = nir_texture(os.path.join(scenes, name, "left_nir.png")) < FLAT_NIR
+            if flat.shape != g.shape:
+                sys.exit(f"{scenes}/{name}/left_nir.png: size differs from its disp.pfm")
+            rg["plain, flat in NIR"] = rest & flat
+            rg["plain, textured in NIR"] = rest & ~flat
+        for k, m in rg.items():
             t = totals.setdefault(k, [0, 0, 0.0])
             t[0] += m.sum()
             t[1] += (bad & m).sum()

@@ -230,6 +230,10 @@ pub struct LossConfig {
     /// With `nir_fit` and a translator: the fake NIR's cubic among the fit's features (false: the
     /// left VIS's cubic alone).
     pub nir_fit_fake: bool,
+    /// An oracle control: the SMN's NIR appearance term compares the right NIR with the left view's own
+    /// NIR rendering (a perfect translator), in place of the fake NIR or the raw VIS. Procedural
+    /// training data only (the one source that renders it); the SMN's inputs are unchanged.
+    pub nir_oracle: bool,
 }
 
 impl Default for LossConfig {
@@ -257,6 +261,7 @@ impl Default for LossConfig {
             nir_fit: false,
             nir_fit_tile: 0,
             nir_fit_fake: true,
+            nir_oracle: false,
         }
     }
 }
@@ -482,6 +487,22 @@ impl Config {
         }
         if self.loss.nir_fit && self.loss.supervision == Supervision::Vis {
             bail!("config: loss.nir_fit needs a NIR appearance term (loss.supervision is \"vis\")");
+        }
+        if self.loss.nir_oracle {
+            if self.loss.supervision == Supervision::Vis {
+                bail!("config: loss.nir_oracle needs a NIR appearance term (loss.supervision is \"vis\")");
+            }
+            if self.loss.nir_fit {
+                bail!("config: loss.nir_oracle and loss.nir_fit both replace the NIR term's left image: set one");
+            }
+            if self.data.format != DataFormat::Procedural {
+                bail!(
+                    "config: loss.nir_oracle needs procedural training data (data.format), which renders the left NIR"
+                );
+            }
+            if self.data.procedural_right != Spectrum::Nir {
+                bail!("config: loss.nir_oracle compares against a NIR right view (data.procedural_right is \"vis\")");
+            }
         }
         if self.loss.nir_fit_tile < 0 || (self.loss.nir_fit_tile > 0 && self.loss.nir_fit_tile < 8) {
             bail!("config: loss.nir_fit_tile = {}: 0 (one fit per image) or at least 8 pixels", self.loss.nir_fit_tile);

@@ -422,6 +422,7 @@ fn write_outputs(
         left: io::read_image(left)?,
         right: io::read_image(right)?,
         disp: None,
+        left_nir: None,
     };
     data::check_pair(&pair)?;
     let (l, r) = (&pair.left, &pair.right);

@@ -158,6 +158,7 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
         let hb = loader.next_batch()?;
         let (a, b) = hb.to_tensors(opts.device);
         trainer.truth = hb.disp_tensor(opts.device);
+        trainer.left_nir = hb.left_nir_tensor(opts.device);
         let warm = trainer.step < warmup;
         let step = trainer.step;
         let rep = match trainer.train_step(&a, &b, warm) {

@@ -86,6 +86,9 @@ pub struct Trainer {
     /// The current batch's true left disparities [N,1,H,W] in pixels (NaN: none), set by the training
     /// loop before each step where `loss.aux_disparity = "truth"`.
     pub truth: Option<Tensor>,
+    /// The current batch's left views in NIR [N,3,H,W] in [0, 1], set by the training loop before each
+    /// step where `loss.nir_oracle`.
+    pub left_nir: Option<Tensor>,
     /// The SMN steps of the budget (iterations after the warm-up), which `train.smn_lr_schedule`
     /// spans; set by the training loop (0: the schedule is off and `smn_lr` stays as it is).
     pub smn_steps: u64,
@@ -179,6 +182,7 @@ impl Trainer {
             sync_timing: false,
             pending: vec![],
             truth: None,
+            left_nir: None,
             smn_steps: 0,
             smn_lr_scale: 1.0,
             rollbacks: 0,
@@ -474,19 +478,24 @@ impl Trainer {
         let sup = self.cfg.loss.supervision;
         let (a, b) = (to_unit(a), to_unit(b));
         let (fb, fa) = (fb.map(|t| to_unit(&t.detach())), fa.map(|t| to_unit(&t.detach())));
-        let nir_l = |fb: Option<&Tensor>, default: &Tensor| {
-            if self.cfg.loss.nir_fit {
+        let nir_l = |fb: Option<&Tensor>, default: &Tensor| -> Result<Tensor> {
+            Ok(if self.cfg.loss.nir_oracle {
+                match &self.left_nir {
+                    Some(n) => n.shallow_clone(),
+                    None => bail!("loss.nir_oracle: this batch has no left NIR renderings"),
+                }
+            } else if self.cfg.loss.nir_fit {
                 nir_fit(&a, &b, fb.filter(|_| self.cfg.loss.nir_fit_fake), disp, self.cfg.loss.nir_fit_tile)
             } else {
                 default.shallow_clone()
-            }
+            })
         };
         Ok(match (sup, fb.as_ref().zip(fa.as_ref())) {
-            (Supervision::Cross, _) => (nir_l(None, &a), b),
-            (Supervision::Nir, Some((fb, _))) => (nir_l(Some(fb), fb), b),
+            (Supervision::Cross, _) => (nir_l(None, &a)?, b),
+            (Supervision::Nir, Some((fb, _))) => (nir_l(Some(fb), fb)?, b),
             (Supervision::Vis, Some((_, fa))) => (a, fa.shallow_clone()),
             (Supervision::Both, Some((fb, fa))) => {
-                (Tensor::cat(&[&a, &nir_l(Some(fb), fb)], 1), Tensor::cat(&[fa, &b], 1))
+                (Tensor::cat(&[&a, &nir_l(Some(fb), fb)?], 1), Tensor::cat(&[fa, &b], 1))
             }
             (s, None) => bail!("loss.supervision = {s:?} needs the STN's translations (model.translator is none)"),
         })

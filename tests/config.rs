@@ -101,6 +101,18 @@ fn bad_values_are_rejected_with_the_key() {
     let sets = ["loss.nir_fit=true".to_string(), "loss.supervision=\"vis\"".to_string()];
     let e = format!("{:#}", Config::load(None, NONE, &sets).unwrap_err());
     assert!(e.contains("loss.nir_fit"), "{e}");
+    // The NIR oracle needs procedural data with a NIR right view, a NIR term, and no fit beside it.
+    for (sets, needle) in [
+        (&["data.format=\"folder\""][..], "procedural training data"),
+        (&["data.procedural_right=\"vis\""][..], "NIR right view"),
+        (&["loss.supervision=\"vis\""][..], "NIR appearance term"),
+        (&["loss.nir_fit=true"][..], "set one"),
+    ] {
+        let mut s: Vec<String> = sets.iter().map(|x| x.to_string()).collect();
+        s.push("loss.nir_oracle=true".to_string());
+        let e = format!("{:#}", Config::load(None, NONE, &s).unwrap_err());
+        assert!(e.contains("loss.nir_oracle") && e.contains(needle), "{s:?}: {e}");
+    }
     // A translator-free config must not ask for translated inputs.
     let e = format!("{:#}", Config::load(None, NONE, &["model.translator=\"none\"".to_string()]).unwrap_err());
     assert!(e.contains("model.smn_input"), "{e}");

@@ -118,7 +118,7 @@ fn skip_bad_skips_unreadable_samples_and_counts_them() {
         }
     }
     let src = FolderSource::open(dir.path()).unwrap();
-    let prep = Prepare { size: (64, 64), crop: None, truth: false };
+    let prep = Prepare { size: (64, 64), crop: None, truth: false, left_nir: false };
     let skipped = AtomicUsize::new(0);
     let err = (0..6)
         .find_map(|b| load_batch(&src, &prep, 3, 1, b, false, &skipped).err())
@@ -140,7 +140,7 @@ fn folder_layout_on_the_shared_data_with_16_bit_and_grey_images() {
         let p = src.load(i).unwrap();
         assert_eq!(p.left.c, 3, "{}", p.name);
         assert_eq!(p.right.c, 1, "{}: NIR is grey", p.name);
-        let prep = Prepare { size: (128, 64), crop: Some((64, 64)), truth: false };
+        let prep = Prepare { size: (128, 64), crop: Some((64, 64)), truth: false, left_nir: false };
         let (l, r) = prep.apply(&p, &mut xstereo::rng::Rng::new(1));
         assert_eq!((l.c, l.w, l.h, r.c, r.w, r.h), (3, 64, 64, 3, 64, 64));
     }
@@ -382,7 +382,7 @@ fn loader_order_is_reproducible_from_a_seed_and_resumes_mid_stream() {
     assert_eq!(first.len(), 9);
     // The threaded loader yields the same batches, from any start.
     let src: Arc<dyn PairSource> = Arc::new(ProceduralSource::new(10, 1, 64, 64));
-    let prep = Prepare { size: (64, 64), crop: None, truth: false };
+    let prep = Prepare { size: (64, 64), crop: None, truth: false, left_nir: false };
     let o = LoaderOptions { batch: 3, seed: 42, start: 0, workers: 2, prefetch: 2, skip_bad: false };
     let mut full = Loader::new(src.clone(), prep, o);
     let names: Vec<Vec<String>> = (0..5).map(|_| full.next_batch().unwrap().names).collect();
@@ -394,14 +394,72 @@ fn loader_order_is_reproducible_from_a_seed_and_resumes_mid_stream() {
 }
 
 #[test]
+fn the_left_nir_rendering_is_loaded_for_the_oracle_and_pairs_without_it_are_refused() {
+    // Loaded at the scene's own size, the batch's left NIR is the scene's left NIR in three channels.
+    let src = ProceduralSource::new(2, 5, 64, 64);
+    let skipped = AtomicUsize::new(0);
+    let prep = Prepare { size: (64, 64), crop: None, truth: false, left_nir: true };
+    let hb = load_batch(&src, &prep, 2, 5, 0, false, &skipped).unwrap();
+    let got = hb.left_nir_tensor(tch::Device::Cpu).expect("left NIR loaded");
+    assert_eq!(got.size(), [2, 3, 64, 64]);
+    for (t, name) in hb.names.iter().enumerate() {
+        let i: u64 = name.rsplit('_').next().unwrap().parse().unwrap();
+        let want = xstereo::data::procedural::scene(5, i, 64, 64).left_nir.expect("procedural renders it").to_rgb();
+        let want = tch::Tensor::from_slice(&want.data).view([3, 64, 64]);
+        let diff = (got.get(t as i64) - &want).abs().max().double_value(&[]);
+        assert!(diff < 1e-6, "{name}: left NIR differs by {diff}");
+    }
+    // Under a crop it stays aligned with the left view: the same window of the same scene.
+    let crop = Prepare { size: (64, 64), crop: Some((32, 32)), truth: true, left_nir: true };
+    let hc = load_batch(&src, &crop, 2, 5, 0, false, &skipped).unwrap();
+    assert_eq!(hc.left_nir_tensor(tch::Device::Cpu).unwrap().size(), [2, 3, 32, 32]);
+    // Without the flag nothing is loaded.
+    let none = load_batch(&src, &Prepare { left_nir: false, ..prep }, 2, 5, 0, false, &skipped).unwrap();
+    assert!(none.left_nir.is_none());
+    // A folder scene has no left NIR rendering: the error names the sample and the key.
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join("nonir");
+    write_png(&s.join("left.png"), &solid(3, 16, 16, 0.2)).unwrap();
+    write_png(&s.join("right.png"), &solid(1, 16, 16, 0.2)).unwrap();
+    let src = FolderSource::open(dir.path()).unwrap();
+    let r = load_batch(
+        &src,
+        &Prepare { size: (16, 16), crop: None, truth: false, left_nir: true },
+        1,
+        1,
+        0,
+        false,
+        &skipped,
+    );
+    let e = format!("{:#}", r.err().expect("a scene without left NIR is refused"));
+    assert!(e.contains("nonir") && e.contains("nir_oracle"), "{e}");
+}
+
+#[test]
 fn true_disparities_follow_the_resize_and_pairs_without_them_are_refused() {
     // Procedural scenes at 64x64 loaded at 32x32: the disparities are resized as the images and halved.
     let src = ProceduralSource::new(2, 5, 64, 64);
     let skipped = AtomicUsize::new(0);
-    let full =
-        load_batch(&src, &Prepare { size: (64, 64), crop: None, truth: true }, 2, 5, 0, false, &skipped).unwrap();
-    let half =
-        load_batch(&src, &Prepare { size: (32, 32), crop: None, truth: true }, 2, 5, 0, false, &skipped).unwrap();
+    let full = load_batch(
+        &src,
+        &Prepare { size: (64, 64), crop: None, truth: true, left_nir: false },
+        2,
+        5,
+        0,
+        false,
+        &skipped,
+    )
+    .unwrap();
+    let half = load_batch(
+        &src,
+        &Prepare { size: (32, 32), crop: None, truth: true, left_nir: false },
+        2,
+        5,
+        0,
+        false,
+        &skipped,
+    )
+    .unwrap();
     let mean = |v: &[f32]| v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64;
     let (df, dh) = (full.disp.as_ref().unwrap(), half.disp.as_ref().unwrap());
     assert_eq!((df.len(), dh.len()), (2 * 64 * 64, 2 * 32 * 32));
@@ -410,8 +468,16 @@ fn true_disparities_follow_the_resize_and_pairs_without_them_are_refused() {
     assert!((ratio - 0.5).abs() < 0.01, "disparity ratio {ratio}");
     assert_eq!(full.disp_tensor(tch::Device::Cpu).unwrap().size(), [2, 1, 64, 64]);
     // Without `truth` nothing is loaded.
-    let none =
-        load_batch(&src, &Prepare { size: (64, 64), crop: None, truth: false }, 2, 5, 0, false, &skipped).unwrap();
+    let none = load_batch(
+        &src,
+        &Prepare { size: (64, 64), crop: None, truth: false, left_nir: false },
+        2,
+        5,
+        0,
+        false,
+        &skipped,
+    )
+    .unwrap();
     assert!(none.disp.is_none() && none.disp_tensor(tch::Device::Cpu).is_none());
     // A folder scene without disp.pfm cannot feed loss.aux_disparity = "truth": the error names it.
     let dir = tempfile::tempdir().unwrap();
@@ -419,7 +485,15 @@ fn true_disparities_follow_the_resize_and_pairs_without_them_are_refused() {
     write_png(&s.join("left.png"), &solid(3, 16, 16, 0.2)).unwrap();
     write_png(&s.join("right.png"), &solid(1, 16, 16, 0.2)).unwrap();
     let src = FolderSource::open(dir.path()).unwrap();
-    let r = load_batch(&src, &Prepare { size: (16, 16), crop: None, truth: true }, 1, 1, 0, false, &skipped);
+    let r = load_batch(
+        &src,
+        &Prepare { size: (16, 16), crop: None, truth: true, left_nir: false },
+        1,
+        1,
+        0,
+        false,
+        &skipped,
+    );
     let e = format!("{:#}", r.err().expect("a scene without ground truth is refused"));
     assert!(e.contains("nodisp") && e.contains("aux_disparity"), "{e}");
 }

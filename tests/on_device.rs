@@ -19,7 +19,7 @@ fn test_device() -> Device {
 
 fn batch(device: Device) -> (Tensor, Tensor) {
     let src = xstereo::data::procedural::ProceduralSource::new(4, 9, 64, 64);
-    let prep = xstereo::data::Prepare { size: (64, 64), crop: None, truth: false };
+    let prep = xstereo::data::Prepare { size: (64, 64), crop: None, truth: false, left_nir: false };
     let hb = xstereo::data::loader::load_batch(&src, &prep, 2, 9, 0, false, &Default::default()).unwrap();
     hb.to_tensors(device)
 }

@@ -39,7 +39,7 @@ fn deltas(n: &Networks, s: &Snap) -> (f64, f64, f64) {
 
 fn batch() -> (Tensor, Tensor) {
     let src = xstereo::data::procedural::ProceduralSource::new(4, 9, 64, 64);
-    let prep = xstereo::data::Prepare { size: (64, 64), crop: None, truth: false };
+    let prep = xstereo::data::Prepare { size: (64, 64), crop: None, truth: false, left_nir: false };
     let hb = xstereo::data::loader::load_batch(&src, &prep, 2, 9, 0, false, &Default::default()).unwrap();
     hb.to_tensors(Device::Cpu)
 }
@@ -133,6 +133,37 @@ fn aux_with_the_true_disparity_trains_the_stn_and_needs_the_batch_truth() {
     assert!(stn > 0.0 && disc == 0.0 && smn == 0.0, "step 4 (aux, truth): stn {stn} disc {disc} smn {smn}");
     let aux = rep.losses.iter().find(|l| l.0 == "aux").expect("aux reported").1.double_value(&[]);
     assert!(aux.is_finite() && aux > 0.0, "aux loss {aux}");
+}
+
+#[test]
+fn the_nir_oracle_supervises_the_smn_with_the_left_nir_and_needs_the_batch_to_have_it() {
+    // Only SMN (VIS left, NIR right as inputs): its appearance term compares the right NIR with the
+    // left view's NIR rendering under the oracle, and with the raw VIS without it.
+    let sets = ["model.translator=\"none\"", "model.smn_input=\"ori\"", "loss.supervision=\"cross\"", "loss.aux=false"];
+    let plain = tiny_with(&sets);
+    let mut with: Vec<&str> = sets.to_vec();
+    with.push("loss.nir_oracle=true");
+    let cfg = tiny_with(&with);
+    let src = xstereo::data::procedural::ProceduralSource::new(4, 9, 64, 64);
+    let prep = xstereo::data::Prepare::from_config(&cfg);
+    assert!(prep.left_nir, "the config asks the loader for the left NIR");
+    let hb = xstereo::data::loader::load_batch(&src, &prep, 2, 9, 0, false, &Default::default()).unwrap();
+    let (a, b) = hb.to_tensors(Device::Cpu);
+    let mut rep = StepReport::default();
+    let mut t = Trainer::new(&cfg, Device::Cpu, 1);
+    let e = format!("{:#}", t.step_smn(&a, &b, &mut rep).err().expect("no left NIR in the trainer"));
+    assert!(e.contains("nir_oracle"), "{e}");
+    t.left_nir = hb.left_nir_tensor(Device::Cpu);
+    let ap = |t: &mut Trainer| {
+        let mut rep = StepReport::default();
+        t.step_smn(&a, &b, &mut rep).unwrap();
+        rep.losses.iter().find(|l| l.0 == "smn_ap").expect("smn_ap reported").1.double_value(&[])
+    };
+    let oracle = ap(&mut t);
+    let cross = ap(&mut Trainer::new(&plain, Device::Cpu, 1));
+    // Same seed, same untrained SMN: only the left image of the appearance term differs, and the
+    // NIR rendering of the left view is far closer to the right NIR than the VIS image is.
+    assert!(oracle < 0.8 * cross, "appearance under the oracle {oracle}, against the raw VIS {cross}");
 }
 
 #[test]

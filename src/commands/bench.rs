@@ -128,6 +128,7 @@ pub fn bench_train(
         let hb = loader.next_batch()?;
         let (a, b) = hb.to_tensors(device);
         trainer.truth = hb.disp_tensor(device);
+        trainer.left_nir = hb.left_nir_tensor(device);
         let rep = trainer.train_step(&a, &b, false)?;
         sync(device);
         trainer.flush()?;

@@ -24,8 +24,15 @@ fn load_entry(e: &Entry) -> Result<RawPair> {
         Some(p) => Some(read_pfm(p)?),
         None => None,
     };
-    let pair =
-        RawPair { name: e.name.clone(), left_path: e.left.clone(), right_path: e.right.clone(), left, right, disp };
+    let pair = RawPair {
+        name: e.name.clone(),
+        left_path: e.left.clone(),
+        right_path: e.right.clone(),
+        left,
+        right,
+        disp,
+        left_nir: None,
+    };
     check_pair(&pair)?;
     Ok(pair)
 }

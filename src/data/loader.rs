@@ -22,6 +22,8 @@ pub struct HostBatch {
     pub right: Vec<f32>,
     /// The left views' true disparities in pixels, [N, 1, H, W] (NaN: none), where `Prepare::truth`.
     pub disp: Option<Vec<f32>>,
+    /// The left views' NIR renderings, [N, 3, H, W] in [0, 1], where `Prepare::left_nir`.
+    pub left_nir: Option<Vec<f32>>,
     pub names: Vec<String>,
 }
 
@@ -37,6 +39,12 @@ impl HostBatch {
     pub fn disp_tensor(&self, device: tch::Device) -> Option<tch::Tensor> {
         let shape = [self.n as i64, 1, self.h as i64, self.w as i64];
         self.disp.as_ref().map(|d| tch::Tensor::from_slice(d).view(shape).to_device(device))
+    }
+
+    /// The left views' NIR renderings [N, 3, H, W] in [0, 1] on `device`, where loaded.
+    pub fn left_nir_tensor(&self, device: tch::Device) -> Option<tch::Tensor> {
+        let shape = [self.n as i64, 3, self.h as i64, self.w as i64];
+        self.left_nir.as_ref().map(|d| tch::Tensor::from_slice(d).view(shape).to_device(device))
     }
 }
 
@@ -74,6 +82,7 @@ pub fn load_batch(
         left: Vec::with_capacity(batch * 3 * h * w),
         right: Vec::with_capacity(batch * 3 * h * w),
         disp: prep.truth.then(|| Vec::with_capacity(batch * h * w)),
+        left_nir: prep.left_nir.then(|| Vec::with_capacity(batch * 3 * h * w)),
         names: vec![],
     };
     let len = src.len();
@@ -98,12 +107,22 @@ pub fn load_batch(
                 src.name(i)
             );
         }
+        if prep.left_nir && pair.left_nir.is_none() {
+            anyhow::bail!(
+                "loss.nir_oracle needs the left view's NIR rendering (procedural data), and sample {} ({}) has none",
+                i,
+                src.name(i)
+            );
+        }
         let mut rng = Rng::derive(seed, &[b, t as u64, 0xC409]);
-        let (l, r, d) = prep.apply_with_truth(&pair, &mut rng);
-        hb.left.extend_from_slice(&l.data);
-        hb.right.extend_from_slice(&r.data);
-        if let (Some(all), Some(d)) = (hb.disp.as_mut(), d) {
+        let s = prep.prepare(&pair, &mut rng);
+        hb.left.extend_from_slice(&s.left.data);
+        hb.right.extend_from_slice(&s.right.data);
+        if let (Some(all), Some(d)) = (hb.disp.as_mut(), s.disp) {
             all.extend_from_slice(&d.data);
+        }
+        if let (Some(all), Some(n)) = (hb.left_nir.as_mut(), s.left_nir) {
+            all.extend_from_slice(&n.data);
         }
         hb.names.push(pair.name);
     }

@@ -26,6 +26,9 @@ pub struct RawPair {
     pub left: Image,
     pub right: Image,
     pub disp: Option<Pfm>,
+    /// The left view in NIR, where the data renders it (procedural scenes): not an input, only for
+    /// `loss.nir_oracle`.
+    pub left_nir: Option<Image>,
 }
 
 /// A dataset: a numbered collection of stereo pairs that worker threads may load concurrently.
@@ -82,19 +85,31 @@ pub fn check_pair(p: &RawPair) -> Result<()> {
 }
 
 /// How every training sample is prepared: resize to `size`, then (optionally) a random `crop`; with
-/// `truth`, the ground-truth disparity too (for `loss.aux_disparity = "truth"`).
+/// `truth`, the ground-truth disparity too (for `loss.aux_disparity = "truth"`), and with `left_nir`
+/// the left view's NIR rendering (for `loss.nir_oracle`).
 #[derive(Debug, Clone, Copy)]
 pub struct Prepare {
     pub size: (usize, usize),
     pub crop: Option<(usize, usize)>,
     pub truth: bool,
+    pub left_nir: bool,
+}
+
+/// One prepared sample: left and right as 3-channel images, and where asked the true disparity (one
+/// channel, pixels of the output) and the left view's NIR (3 channels), all under the same crop.
+pub struct Prepared {
+    pub left: Image,
+    pub right: Image,
+    pub disp: Option<Image>,
+    pub left_nir: Option<Image>,
 }
 
 impl Prepare {
     pub fn from_config(cfg: &Config) -> Self {
         let crop = (cfg.data.crop_width > 0).then_some((cfg.data.crop_width as usize, cfg.data.crop_height as usize));
         let truth = cfg.loss.aux && cfg.loss.aux_disparity == crate::config::AuxDisparity::Truth;
-        Prepare { size: (cfg.data.width as usize, cfg.data.height as usize), crop, truth }
+        let left_nir = cfg.loss.nir_oracle;
+        Prepare { size: (cfg.data.width as usize, cfg.data.height as usize), crop, truth, left_nir }
     }
 
     pub fn out_size(&self) -> (usize, usize) {
@@ -104,14 +119,15 @@ impl Prepare {
     /// Left and right as 3-channel images of `out_size()`; the crop window is the same in both views
     /// (a crop keeps the horizontal epipolar geometry and the disparities).
     pub fn apply(&self, p: &RawPair, rng: &mut Rng) -> (Image, Image) {
-        let (l, r, _) = self.apply_with_truth(p, rng);
-        (l, r)
+        let s = self.prepare(p, rng);
+        (s.left, s.right)
     }
 
     /// As `apply`, and where `truth` is set the left view's true disparity in pixels of the output
     /// (resized as the images, its values times the width ratio; NaN where the data has none, which
-    /// includes pairs without ground truth).
-    pub fn apply_with_truth(&self, p: &RawPair, rng: &mut Rng) -> (Image, Image, Option<Image>) {
+    /// includes pairs without ground truth); where `left_nir` is set the left view's NIR rendering
+    /// (None where the data has none).
+    pub fn prepare(&self, p: &RawPair, rng: &mut Rng) -> Prepared {
         let (w, h) = self.size;
         let l = p.left.to_rgb().resize(w, h);
         let r = p.right.to_rgb().resize(w, h);
@@ -126,13 +142,15 @@ impl Prepare {
             }
             None => Image { c: 1, h, w, data: vec![f32::NAN; w * h] },
         });
+        let n = if self.left_nir { p.left_nir.as_ref().map(|n| n.to_rgb().resize(w, h)) } else { None };
         match self.crop {
             Some((cw, ch)) => {
                 let x0 = rng.below(w - cw + 1);
                 let y0 = rng.below(h - ch + 1);
-                (l.crop(x0, y0, cw, ch), r.crop(x0, y0, cw, ch), d.map(|d| d.crop(x0, y0, cw, ch)))
+                let crop = |i: Image| i.crop(x0, y0, cw, ch);
+                Prepared { left: crop(l), right: crop(r), disp: d.map(crop), left_nir: n.map(crop) }
             }
-            None => (l, r, d),
+            None => Prepared { left: l, right: r, disp: d, left_nir: n },
         }
     }
 }

@@ -143,6 +143,7 @@ impl PairSource for PittsSource {
             left: read_image(&e.rgb)?,
             right: read_image(&e.nir)?,
             disp: None,
+            left_nir: None,
         };
         check_pair(&pair)?;
         Ok(pair)

@@ -287,6 +287,7 @@ pub fn pair_of(v: SceneViews, seed: u64, index: u64, right: Spectrum) -> RawPair
             Spectrum::Vis => v.right_vis,
         },
         disp: Some(v.disp),
+        left_nir: Some(v.left_nir),
     }
 }
 
