@@ -393,6 +393,18 @@ fn loader_order_is_reproducible_from_a_seed_and_resumes_mid_stream() {
     assert_eq!(names[0], expect);
 }
 
+/// The error of loading, under `prep`, a folder with one 16x16 scene `name` of only left.png and
+/// right.png (no ground truth, no left NIR): a loader that needs either must refuse it.
+fn bare_folder_scene_error(name: &str, prep: Prepare) -> String {
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join(name);
+    write_png(&s.join("left.png"), &solid(3, 16, 16, 0.2)).unwrap();
+    write_png(&s.join("right.png"), &solid(1, 16, 16, 0.2)).unwrap();
+    let src = FolderSource::open(dir.path()).unwrap();
+    let r = load_batch(&src, &prep, 1, 1, 0, false, &AtomicUsize::new(0));
+    format!("{:#}", r.err().expect("a scene without what the loader needs is refused"))
+}
+
 #[test]
 fn the_left_nir_rendering_is_loaded_for_the_oracle_and_pairs_without_it_are_refused() {
     // Loaded at the scene's own size, the batch's left NIR is the scene's left NIR in three channels.
@@ -417,21 +429,7 @@ fn the_left_nir_rendering_is_loaded_for_the_oracle_and_pairs_without_it_are_refu
     let none = load_batch(&src, &Prepare { left_nir: false, ..prep }, 2, 5, 0, false, &skipped).unwrap();
     assert!(none.left_nir.is_none());
     // A folder scene has no left NIR rendering: the error names the sample and the key.
-    let dir = tempfile::tempdir().unwrap();
-    let s = dir.path().join("nonir");
-    write_png(&s.join("left.png"), &solid(3, 16, 16, 0.2)).unwrap();
-    write_png(&s.join("right.png"), &solid(1, 16, 16, 0.2)).unwrap();
-    let src = FolderSource::open(dir.path()).unwrap();
-    let r = load_batch(
-        &src,
-        &Prepare { size: (16, 16), crop: None, truth: false, left_nir: true },
-        1,
-        1,
-        0,
-        false,
-        &skipped,
-    );
-    let e = format!("{:#}", r.err().expect("a scene without left NIR is refused"));
+    let e = bare_folder_scene_error("nonir", Prepare { size: (16, 16), crop: None, truth: false, left_nir: true });
     assert!(e.contains("nonir") && e.contains("nir_oracle"), "{e}");
 }
 
@@ -480,20 +478,6 @@ fn true_disparities_follow_the_resize_and_pairs_without_them_are_refused() {
     .unwrap();
     assert!(none.disp.is_none() && none.disp_tensor(tch::Device::Cpu).is_none());
     // A folder scene without disp.pfm cannot feed loss.aux_disparity = "truth": the error names it.
-    let dir = tempfile::tempdir().unwrap();
-    let s = dir.path().join("nodisp");
-    write_png(&s.join("left.png"), &solid(3, 16, 16, 0.2)).unwrap();
-    write_png(&s.join("right.png"), &solid(1, 16, 16, 0.2)).unwrap();
-    let src = FolderSource::open(dir.path()).unwrap();
-    let r = load_batch(
-        &src,
-        &Prepare { size: (16, 16), crop: None, truth: true, left_nir: false },
-        1,
-        1,
-        0,
-        false,
-        &skipped,
-    );
-    let e = format!("{:#}", r.err().expect("a scene without ground truth is refused"));
+    let e = bare_folder_scene_error("nodisp", Prepare { size: (16, 16), crop: None, truth: true, left_nir: false });
     assert!(e.contains("nodisp") && e.contains("aux_disparity"), "{e}");
 }
