@@ -28,23 +28,25 @@ pub struct HostBatch {
 }
 
 impl HostBatch {
+    /// Planar data `v` of `c` channels per sample as an [N, c, H, W] tensor on `device`.
+    fn planar(&self, v: &[f32], c: i64, device: tch::Device) -> tch::Tensor {
+        tch::Tensor::from_slice(v).view([self.n as i64, c, self.h as i64, self.w as i64]).to_device(device)
+    }
+
     /// Tensors in [-1, 1] on `device`, [N, 3, H, W] each.
     pub fn to_tensors(&self, device: tch::Device) -> (tch::Tensor, tch::Tensor) {
-        let shape = [self.n as i64, 3, self.h as i64, self.w as i64];
-        let t = |v: &Vec<f32>| tch::Tensor::from_slice(v).view(shape).to_device(device) * 2.0 - 1.0;
+        let t = |v: &[f32]| self.planar(v, 3, device) * 2.0 - 1.0;
         (t(&self.left), t(&self.right))
     }
 
     /// The true disparities [N, 1, H, W] in pixels on `device` (NaN where none), where loaded.
     pub fn disp_tensor(&self, device: tch::Device) -> Option<tch::Tensor> {
-        let shape = [self.n as i64, 1, self.h as i64, self.w as i64];
-        self.disp.as_ref().map(|d| tch::Tensor::from_slice(d).view(shape).to_device(device))
+        self.disp.as_ref().map(|d| self.planar(d, 1, device))
     }
 
     /// The left views' NIR renderings [N, 3, H, W] in [0, 1] on `device`, where loaded.
     pub fn left_nir_tensor(&self, device: tch::Device) -> Option<tch::Tensor> {
-        let shape = [self.n as i64, 3, self.h as i64, self.w as i64];
-        self.left_nir.as_ref().map(|d| tch::Tensor::from_slice(d).view(shape).to_device(device))
+        self.left_nir.as_ref().map(|d| self.planar(d, 3, device))
     }
 }
 
