@@ -2,10 +2,14 @@
 # xstereo against the lean PyTorch eager reference (scripts/pytorch_reference.py) on this machine: the
 # same networks, sizes, batch, threads and precision, timed in the same run, one after the other.
 # With no size given it runs the three sizes of issue 15: 128x128 batch 4 at the cpu-small widths,
-# 256x192 batch 1 and 512x384 batch 1 at the paper's widths. PyTorch runs twice per size, with step 4
-# keeping step 3's translation graph and with step 4 recomputing it; the iteration, inference and peak
-# ratios are taken against the better of the two for that figure (the strongest baseline), the step
-# ratios against `keep`, xstereo's own order (recompute moves a translation pass from step 3 to step 4).
+# 256x192 batch 1 and 512x384 batch 1 at the paper's widths. PyTorch runs four times per size: in the
+# paper's order with step 4 keeping step 3's translation graph (`keep`) and recomputing it
+# (`recompute`), and in xstereo's order (`cut`: step 2's graph cut at each fake, step 4 before step 3's
+# backward) with the NIR view's GAN translation kept or recomputed (`cut-fa`, as
+# `train.gan_translations`). The iteration, inference and peak ratios are taken against the best of
+# the four for that figure (the strongest baseline), the step ratios against the mode in xstereo's
+# order and the config's `train.gan_translations` (the orders move passes between steps, so step
+# times of different orders do not compare).
 # Prints the JSON lines, then a Markdown table of ratios (xstereo / PyTorch; below 1 is faster or smaller).
 # Usage: scripts/bench_compare.sh [--precision fp32|bf16] [--threads N] [CONFIG WxH BATCH [ITERS] [WARMUP]]
 set -euo pipefail
@@ -32,44 +36,52 @@ lines=()
 for r in "${runs[@]}"; do
   read -r cfg size batch iters warm <<< "$r"
   # The last field takes the rest of the line: the reference's flags for the config's model switches.
-  read -r sw mw pool up flags < <("$py" - "$cfg" <<'PY'
+  read -r sw mw pool up fa flags < <("$py" - "$cfg" <<'PY'
 import sys, tomllib
 c = tomllib.load(open(sys.argv[1], "rb"))
-m, l = c.get("model", {}), c.get("loss", {})
+m, l, t = c.get("model", {}), c.get("loss", {}), c.get("train", {})
 flags = [f for f, on in (("--grey-nir", m.get("grey_nir", False)), ("--colour-path", m.get("stn_colour_path", False))) if on]
 flags += ["--supervision", l.get("supervision", "nir")]
 if l.get("nir_fit", False):
     flags += ["--nir-fit", str(l.get("nir_fit_tile", 0))]
 print(m.get("stn_width", 1.0), m.get("smn_width", 1.0), l.get("pool_size", 50), m.get("stn_upsample", "transpose"),
-      " ".join(flags))
+      t.get("gan_translations", "keep"), " ".join(flags))
 PY
 )
   rs=$(target/release/xstereo bench --config "$cfg" --size "$size" --set "train.batch=$batch" --set "train.precision=$precision" \
        --iters "$iters" --warmup "$warm" --threads "$threads" --device cpu 2>/dev/null)
   echo "xstereo $cfg $size batch $batch: $rs"
   pts=()
-  for s4 in keep recompute; do
-    # shellcheck disable=SC2086  # $flags is empty or whole flags
+  for mode in keep recompute cut cut-fa; do
+    case $mode in
+      keep) order="--step4 keep" ;;
+      recompute) order="--step4 recompute" ;;
+      cut) order="--g-backward cut --step4 first" ;;
+      cut-fa) order="--g-backward cut --step4 first --fake-a recompute" ;;
+    esac
+    # shellcheck disable=SC2086  # $flags and $order are empty or whole flags
     pt=$("$py" -W ignore scripts/pytorch_reference.py --width "$sw" --smn-width "$mw" --pool "$pool" --upsample "$up" $flags \
-         --size "$size" --batch "$batch" --iters "$iters" --warmup "$warm" --threads "$threads" --step4 "$s4" --precision "$precision")
-    echo "pytorch ($s4) $cfg $size batch $batch: $pt"
+         --size "$size" --batch "$batch" --iters "$iters" --warmup "$warm" --threads "$threads" $order --precision "$precision")
+    echo "pytorch ($mode) $cfg $size batch $batch: $pt"
     pts+=("$pt")
   done
-  lines+=("$(basename "$cfg" .toml) $size b$batch	$rs	${pts[0]}	${pts[1]}")
+  same=${pts[2]}
+  [[ $fa == recompute ]] && same=${pts[3]}
+  lines+=("$(basename "$cfg" .toml) $size b$batch	$rs	$same	${pts[0]}	${pts[1]}	${pts[2]}	${pts[3]}")
 done
 printf '%s\n' "${lines[@]}" | "$py" -c '
 import json, sys
 print("| size | iteration | inference | peak RSS | step d | step g | step smn | step aux |")
 print("|---|---|---|---|---|---|---|---|")
 for line in sys.stdin:
-    name, r, k, c = line.rstrip("\n").split("\t")
-    r, p = json.loads(r), [json.loads(k), json.loads(c)]
+    name, r, same, *modes = line.rstrip("\n").split("\t")
+    r, same, p = json.loads(r), json.loads(same), [json.loads(q) for q in modes]
     best = lambda f: min(f(q) for q in p)
     cell = lambda x, y, unit: f"{x / y:.2f} ({x:.3g} / {y:.3g} {unit})"
     row = [cell(r["iteration_s"], best(lambda q: q["iteration_s"]), "s"), cell(r["infer_s"], best(lambda q: q["infer_s"]), "s"),
            cell(r["peak_rss_mb"], best(lambda q: q["peak_rss_mb"]), "MB")]
-    # Steps against the reference in the order xstereo uses (keep): in recompute mode the translation
-    # forward moves from step 3 to step 4, so step times of the two modes do not compare.
-    row += [cell(r["steps_s"][s], p[0]["steps_s"][s], "s") for s in ("d", "g", "smn", "aux")]
+    # Steps against the reference in the order xstereo uses (the other orders move passes between
+    # steps, so their step times do not compare).
+    row += [cell(r["steps_s"][s], same["steps_s"][s], "s") for s in ("d", "g", "smn", "aux")]
     print(f"| {name} | " + " | ".join(row) + " |")
 '

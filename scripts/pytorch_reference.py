@@ -7,15 +7,23 @@ line with the keys of `xstereo bench`. Written as the leanest plain eager code a
 write for this iteration, so that a ratio against it means something:
 - one GAN forward serves steps 1 and 2; step 1 sees only detached fakes, and step 2 freezes the
   discriminators (requires_grad off) instead of recording them;
-- step 2 in two directions (`--g-backward split`, the default, as xstereo): the translations are made
+- step 2 in two directions (`--g-backward split`, the default): the translations are made
   before step 1, and each direction's cycle, reconstruction and terms after it, differentiated on their
   own (the two share no graph, so one direction's graph is freed before the other's is built; the
   gradients add up in .grad). `joint` builds the whole GAN forward before step 1 and differentiates
-  L_G whole;
+  L_G whole. `cut` (xstereo's since 2026-12-21) cuts each direction's graph at its fake: the
+  adversarial term and the cycle are built on the fake as a leaf and differentiated first, then the
+  fake's own graph with the reconstruction and <fake, gradient at the leaf> (the same gradient; the
+  cycle's graph and the reconstruction's are never alive at once). With it, `--fake-a recompute`
+  (`train.gan_translations = "recompute"`) makes step 1's fake VIS under torch.no_grad() and step 2's
+  B direction translates again with a graph (one more STN forward; one direction's graph at a time);
 - step 3 translates under torch.no_grad() (the SMN sees detached translations); step 4 either keeps
   that pass's graph (`--step4 keep`: the translations are then computed with a graph in step 3, the
-  order xstereo uses) or recomputes the translations with a graph (`--step4 recompute`, the default:
-  one more STN forward, and no STN graph alive while the SMN runs its forward and backward);
+  paper's order), recomputes the translations with a graph (`--step4 recompute`, the default: one more
+  STN forward, and no STN graph alive while the SMN runs its forward and backward), or runs first
+  (`--step4 first`, xstereo's order with `keep`: step 3's translations with a graph, the SMN's
+  disparities under torch.no_grad(), step 4, then step 3 on the detached translations: one more SMN
+  forward without a graph, and no STN graph alive while the SMN trains);
 - in-place ReLU / LeakyReLU wherever autograd allows it (after convolutions and instance norms, whose
   backward does not need their output);
 - zero_grad(set_to_none=True) (PyTorch 2's default), inference under torch.inference_mode();
@@ -301,11 +309,16 @@ def main():
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--pool", type=int, default=50)
     ap.add_argument("--device", default="cpu", help="cpu or cuda (timings synchronise the GPU)")
-    ap.add_argument("--step4", choices=["keep", "recompute"], default="recompute",
-                    help="step 4's translations: the graph of step 3's pass, or a new pass with a graph")
-    ap.add_argument("--g-backward", choices=["split", "joint"], default="split",
+    ap.add_argument("--step4", choices=["keep", "recompute", "first"], default="recompute",
+                    help="step 4's translations: the graph of step 3's pass, a new pass with a graph, or step 3's "
+                         "pass with its graph and step 4 run before step 3's backward (first, as xstereo with keep)")
+    ap.add_argument("--g-backward", choices=["split", "joint", "cut"], default="split",
                     help="step 2: each direction's terms differentiated on their own, one graph alive at a time "
-                         "(split, as xstereo), or L_G whole after the whole GAN forward (joint)")
+                         "(split), that with each direction's graph cut at the fake (cut, as xstereo), or L_G "
+                         "whole after the whole GAN forward (joint)")
+    ap.add_argument("--fake-a", choices=["keep", "recompute"], default="keep",
+                    help="train.gan_translations: the NIR view's translation for steps 1-2 with its graph, or "
+                         "without one for step 1 and again with one in step 2 (needs --g-backward cut)")
     ap.add_argument("--precision", choices=["fp32", "bf16"], default="fp32")
     ap.add_argument("--upsample", choices=["transpose", "resize"], default="transpose", help="model.stn_upsample")
     ap.add_argument("--grey-nir", action="store_true", help="model.grey_nir: G_B outputs one channel, replicated")
@@ -316,6 +329,8 @@ def main():
     ap.add_argument("--nir-fit", type=int, default=-1, help="loss.nir_fit with loss.nir_fit_tile = TILE (0: one map per image; -1: off)")
     ap.add_argument("--infer-only", action="store_true", help="time inference only (no training iterations)")
     a = ap.parse_args()
+    if a.fake_a == "recompute" and a.g_backward != "cut":
+        ap.error("--fake-a recompute needs --g-backward cut")
     dev = torch.device(a.device)
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     if dev.type == "cuda":
@@ -357,8 +372,14 @@ def main():
         tt = t0
         ai, bi = flip(A), flip(B)
         with cast:
-            xa, xb = F(ai), F(bi)
-            fb, fa = GB(xa, path(PB, ai)), GA(xb, path(PA, bi))
+            xa = F(ai)
+            fb = GB(xa, path(PB, ai))
+            if a.fake_a == "recompute":
+                with torch.no_grad():
+                    xb, fa = None, GA(F(bi), path(PA, bi))
+            else:
+                xb = F(bi)
+                fa = GA(xb, path(PA, bi))
             # Each direction's cycle and reconstruction (A -> B -> A and A's, or B's).
             rest_a = lambda: (GA(F(fb), path(PA, fb)), GA(xa))
             rest_b = lambda: (GB(F(fa), path(PB, fa)), GB(xb))
@@ -383,6 +404,26 @@ def main():
             with cast:
                 lg = term(DB, fb, ca, ra, ai) + term(DA, fa, cb, rb, bi)
             lg.backward()
+        elif a.g_backward == "cut":
+            # Each direction's graph cut at the fake: the adversarial term and the cycle on the fake
+            # as a leaf first (their graph freed, the gradient at the fake left in leaf.grad), then the
+            # fake's own graph with the reconstruction and <fake, that gradient>.
+            for D, dirn, real in ((DB, "a", ai), (DA, "b", bi)):
+                with cast:
+                    if dirn == "a":
+                        fake, x, G, back = fb, xa, GA, lambda t: GA(F(t), path(PA, t))
+                    else:
+                        if xb is None:  # --fake-a recompute: this direction's translation again, with a graph
+                            xb = F(bi)
+                            fa = GA(xb, path(PA, bi))
+                        fake, x, G, back = fa, xb, GB, lambda t: GB(F(t), path(PB, t))
+                    leaf = fake.detach().requires_grad_(True)
+                    down = ((D(leaf) - 1) ** 2).mean() + 10 * (back(leaf) - real).abs().mean()
+                down.backward()
+                with cast:
+                    up = 5 * (G(x) - real).abs().mean() + (fake * leaf.grad).sum()
+                up.backward()
+                del leaf, down, up, fake, x
         else:
             # The two directions share no graph: each one's terms are built and differentiated
             # (its graph freed) before the other's, and the gradients add up in .grad.
@@ -399,42 +440,64 @@ def main():
         if a.g_backward == "joint":
             del ca, cb, ra, rb
         sync(); t1 = time.perf_counter(); s2 = t1 - tt; tt = t1
-        # Step 3
         translate = lambda: (GB(F(A), path(PB, A)), GA(F(B), path(PA, B)))
-        with cast:
-            if a.step4 == "keep":
-                fbl, far = translate()
+        inputs = lambda fbl, far: torch.cat([inorm(torch.cat([A, fbl.detach()], 1)), inorm(torch.cat([far.detach(), B], 1))], 1)
+
+        def step3(fbl, far):
+            opt_s.zero_grad(set_to_none=True)
+            with cast:
+                disp = S(inputs(fbl, far))
+            nir_l = unit(fbl.detach())
+            if a.nir_fit >= 0:
+                d0 = Fn.interpolate(disp[0][:, 0:1].detach().float(), size=(h, w), mode="bilinear", align_corners=False) * w
+                nir_l = nir_fit(unit(A), unit(B), nir_l, d0, a.nir_fit)
+            if a.supervision == "both":
+                ls = smn_loss(disp, torch.cat([unit(A), nir_l], 1), unit(torch.cat([far.detach(), B], 1)))
             else:
-                with torch.no_grad():
-                    fbl, far = translate()
-        opt_s.zero_grad(set_to_none=True)
-        x = torch.cat([inorm(torch.cat([A, fbl.detach()], 1)), inorm(torch.cat([far.detach(), B], 1))], 1)
-        with cast:
-            disp = S(x)
-        nir_l = unit(fbl.detach())
-        if a.nir_fit >= 0:
-            d0 = Fn.interpolate(disp[0][:, 0:1].detach().float(), size=(h, w), mode="bilinear", align_corners=False) * w
-            nir_l = nir_fit(unit(A), unit(B), nir_l, d0, a.nir_fit)
-        if a.supervision == "both":
-            ls = smn_loss(disp, torch.cat([unit(A), nir_l], 1), unit(torch.cat([far.detach(), B], 1)))
-        else:
-            ls = smn_loss(disp, nir_l, unit(B))
-        ls.backward()
-        opt_s.step()
-        sync(); t1 = time.perf_counter(); s3 = t1 - tt; tt = t1
-        # Step 4
-        if a.step4 == "recompute":
+                ls = smn_loss(disp, nir_l, unit(B))
+            ls.backward()
+            opt_s.step()
+            return disp
+
+        def step4(fbl, far, disp):
+            opt_x.zero_grad(set_to_none=True)
+            up = lambda d: Fn.interpolate(d.detach(), size=(h, w), mode="bilinear", align_corners=False) * w
+            dl, dr = up(disp[0][:, 0:1]), up(disp[0][:, 1:2])
+            wr, ml = warp(B, dl, -1)
+            wl, mr = warp(A, dr, 1)
+            lx = 20 * (masked_mean((fbl - wr).abs(), ml) + masked_mean((far - wl).abs(), mr))
+            lx.backward()
+            opt_x.step()
+
+        if a.step4 == "first":
+            # Step 4 before step 3: the translations with a graph, the SMN's disparities without one,
+            # step 4 (freeing the translation graph), then step 3 on the same detached translations
+            # (the same two updates: step 4 uses step 3's disparities from before the SMN's update).
             with cast:
                 fbl, far = translate()
-        opt_x.zero_grad(set_to_none=True)
-        up = lambda d: Fn.interpolate(d.detach(), size=(h, w), mode="bilinear", align_corners=False) * w
-        dl, dr = up(disp[0][:, 0:1]), up(disp[0][:, 1:2])
-        wr, ml = warp(B, dl, -1)
-        wl, mr = warp(A, dr, 1)
-        lx = 20 * (masked_mean((fbl - wr).abs(), ml) + masked_mean((far - wl).abs(), mr))
-        lx.backward()
-        opt_x.step()
-        sync(); t1 = time.perf_counter(); s4 = t1 - tt
+                with torch.no_grad():
+                    disp0 = S(inputs(fbl, far))
+            step4(fbl, far, disp0)
+            fbl, far = fbl.detach(), far.detach()
+            sync(); t1 = time.perf_counter(); s4 = t1 - tt; tt = t1
+            step3(fbl, far)
+            sync(); t1 = time.perf_counter(); s3 = t1 - tt
+        else:
+            # Step 3
+            with cast:
+                if a.step4 == "keep":
+                    fbl, far = translate()
+                else:
+                    with torch.no_grad():
+                        fbl, far = translate()
+            disp = step3(fbl, far)
+            sync(); t1 = time.perf_counter(); s3 = t1 - tt; tt = t1
+            # Step 4
+            if a.step4 == "recompute":
+                with cast:
+                    fbl, far = translate()
+            step4(fbl, far, disp)
+            sync(); t1 = time.perf_counter(); s4 = t1 - tt
         if it >= a.warmup:
             times.append(t1 - t0)
             for k, v in enumerate((s1, s2, s3, s4)):
@@ -460,7 +523,7 @@ def main():
         "infer_s": med(inf), "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "peak_gpu_mib": torch.cuda.max_memory_reserved() / 2**20 if dev.type == "cuda" else None,
         "size": f"{w}x{h}", "batch": a.batch, "threads": torch.get_num_threads(), "device": a.device, "iters": a.iters,
-        "step4": a.step4, "g_backward": a.g_backward, "precision": a.precision, "upsample": a.upsample, "grey_nir": a.grey_nir,
+        "step4": a.step4, "g_backward": a.g_backward, "fake_a": a.fake_a, "precision": a.precision, "upsample": a.upsample, "grey_nir": a.grey_nir,
         "colour_path": a.colour_path, "supervision": a.supervision, "nir_fit": a.nir_fit,
     }))
 

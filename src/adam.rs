@@ -51,8 +51,28 @@ impl Adam {
     /// where given: a loss taken in parts, each part's graph freed by its own backward pass before the
     /// next part is built, then one `step` on the sum.
     pub fn gradients(&self, loss: &Tensor, acc: Option<Vec<Tensor>>) -> Vec<Tensor> {
-        let params: Vec<&Tensor> = self.params.iter().map(|(_, p)| p).collect();
-        let grads = Tensor::run_backward(&[loss], &params, false, false);
+        self.gradients_and_at(loss, None, acc).0
+    }
+
+    /// `gradients`, and where `at` is given the gradient of `loss` at that tensor too (a leaf made
+    /// with `detach().set_requires_grad(true)`): a graph cut in two at `at`, whose downstream half is
+    /// differentiated first and whose upstream half then takes that gradient in
+    /// (`Trainer::step_translators`). The gradient at `at` is undefined where `loss` does not reach it.
+    pub fn gradients_and_at(
+        &self,
+        loss: &Tensor,
+        at: Option<&Tensor>,
+        acc: Option<Vec<Tensor>>,
+    ) -> (Vec<Tensor>, Option<Tensor>) {
+        let mut inputs: Vec<&Tensor> = self.params.iter().map(|(_, p)| p).collect();
+        inputs.extend(at);
+        let mut grads = Tensor::run_backward(&[loss], &inputs, false, false);
+        let g_at = at.map(|_| grads.pop().expect("one gradient per input"));
+        (self.accumulate(grads, acc), g_at)
+    }
+
+    /// `grads` added to `acc`'s where given (an undefined gradient adds nothing).
+    fn accumulate(&self, grads: Vec<Tensor>, acc: Option<Vec<Tensor>>) -> Vec<Tensor> {
         let Some(acc) = acc else { return grads };
         tch::no_grad(|| {
             acc.into_iter()

@@ -52,8 +52,10 @@ pub enum Supervision {
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
-pub enum AuxTranslations {
+pub enum Reuse {
+    /// Keep the pass's graph for the later step that trains through it.
     Keep,
+    /// Make the pass without a graph, and again with one where a step trains through it.
     Recompute,
 }
 
@@ -302,7 +304,13 @@ pub struct TrainConfig {
     /// Step 4's translations: `keep` the graph of step 3's translation pass (one STN forward, its graph
     /// alive while the SMN trains) or `recompute` them in step 4 (one more STN forward, less memory at
     /// step 3). The same function either way.
-    pub aux_translations: AuxTranslations,
+    pub aux_translations: Reuse,
+    /// The NIR view's translation for steps 1-2: `keep` its graph from before step 1 until step 2's B
+    /// direction (both directions' translation graphs alive while step 2's A direction trains), or
+    /// `recompute` it (step 1's fake VIS made without a graph, step 2's B direction translating again
+    /// with one: one more STN forward, one direction's graph alive at a time in step 2). The same
+    /// function either way.
+    pub gan_translations: Reuse,
     /// The translator's steps (1, 2 and 4) run on every this many full iterations (those where the
     /// SMN's step count is a multiple of it); the SMN's step 3 runs on every one. 1: all four steps
     /// every iteration, as the paper. Warm-up iterations always run steps 1-2.
@@ -342,7 +350,8 @@ impl Default for TrainConfig {
             keep_checkpoints: 3,
             val_every: 0,
             precision: Precision::Fp32,
-            aux_translations: AuxTranslations::Keep,
+            aux_translations: Reuse::Keep,
+            gan_translations: Reuse::Recompute,
             stn_every: 1,
             dead_smn_rollbacks: 3,
             rollback_clamped: 0.99,

@@ -73,16 +73,45 @@ pub fn set_threads(threads: usize) -> usize {
     tch::get_num_threads() as usize
 }
 
-/// Keeps large freed buffers in the process heap for reuse (glibc only; `XSTEREO_MALLOC=system`
-/// leaves glibc's defaults). libtorch's CPU allocator takes every tensor from `malloc`; glibc serves
-/// blocks over 32 MB with fresh `mmap`s and unmaps them on free, so each large activation of a step is
-/// page-faulted and zeroed by the kernel again. Measured on the paper preset at 512x384 (2 cores): page
-/// faults 6.2 M -> 2.0 M and system time 17 -> 9 s over two iterations and the inference runs, the
-/// iteration 3 % and the inference 7 % faster, peak memory no higher. Call it first, before any tensor.
+/// How the CPU allocator is set (glibc only), from `XSTEREO_MALLOC`, read once.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MallocPolicy {
+    /// Freed large buffers stay in the process heap for reuse, and the free memory is handed back to
+    /// the system at each step boundary of training (`malloc_trim`): the default.
+    Trim,
+    /// Freed large buffers stay in the process heap for reuse, never handed back.
+    Heap,
+    /// glibc's own defaults.
+    System,
+}
+
+/// The allocator policy in force: `XSTEREO_MALLOC=trim|heap|system` (unset: `trim`; any other value
+/// is named in a warning and the default taken).
+pub fn malloc_policy() -> MallocPolicy {
+    static POLICY: std::sync::OnceLock<MallocPolicy> = std::sync::OnceLock::new();
+    *POLICY.get_or_init(|| match std::env::var("XSTEREO_MALLOC").as_deref() {
+        Err(_) | Ok("trim") => MallocPolicy::Trim,
+        Ok("heap") => MallocPolicy::Heap,
+        Ok("system") => MallocPolicy::System,
+        Ok(other) => {
+            // Read before logging is set up (the allocator is set before anything else).
+            eprintln!("warning: XSTEREO_MALLOC={other}: expected trim, heap or system; using trim");
+            MallocPolicy::Trim
+        }
+    })
+}
+
+/// Keeps large freed buffers in the process heap for reuse (glibc only; under
+/// `XSTEREO_MALLOC=system` glibc's defaults stay). libtorch's CPU allocator takes every tensor from
+/// `malloc`; glibc serves blocks over 32 MB with fresh `mmap`s and unmaps them on free, so each large
+/// activation of a step is page-faulted and zeroed by the kernel again. Measured on the paper preset
+/// at 512x384 (2 cores): page faults 6.2 M -> 2.0 M and system time 17 -> 9 s over two iterations and
+/// the inference runs, the iteration 3 % and the inference 7 % faster, peak memory no higher. Call it
+/// first, before any tensor.
 pub fn tune_cpu_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
-        if std::env::var("XSTEREO_MALLOC").is_ok_and(|v| v == "system") {
+        if malloc_policy() == MallocPolicy::System {
             return;
         }
         extern "C" {
@@ -96,6 +125,49 @@ pub fn tune_cpu_allocator() {
             mallopt(M_MMAP_MAX, 0);
             mallopt(M_TRIM_THRESHOLD, i32::MAX);
             mallopt(M_TOP_PAD, 256 << 20);
+        }
+    }
+}
+
+/// At a step boundary of training, under `MallocPolicy::Trim`: hands the heap's free memory back to
+/// the system (glibc's `malloc_trim(0)`, which releases every free page, not only the heap's top)
+/// where over 768 MB are free (glibc's count, which includes the 256 MB the heap is grown by ahead
+/// of use, not yet resident). What a step frees stays resident under `heap` and is
+/// counted again in the next step's peak wherever that step cannot reuse it in place (a buffer of
+/// another size, or one freed between live ones); trimmed, it costs a page fault when reused. Below
+/// the threshold (the cpu-small preset's steps, where the faults cost 10-20 % of an iteration and the
+/// trim saved 35 MB) the heap is left as it is.
+pub fn trim_heap() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        if malloc_policy() != MallocPolicy::Trim {
+            return;
+        }
+        /// glibc's `struct mallinfo2` (all fields `size_t`).
+        #[repr(C)]
+        struct MallInfo2 {
+            arena: usize,
+            ordblks: usize,
+            smblks: usize,
+            hblks: usize,
+            hblkhd: usize,
+            usmblks: usize,
+            fsmblks: usize,
+            uordblks: usize,
+            fordblks: usize,
+            keepcost: usize,
+        }
+        extern "C" {
+            fn mallinfo2() -> MallInfo2;
+            fn malloc_trim(pad: usize) -> i32;
+        }
+        const TRIM_ABOVE: usize = 768 << 20;
+        // SAFETY: mallinfo2 only reads the allocator's statistics; malloc_trim only hands free memory
+        // back to the system.
+        unsafe {
+            if mallinfo2().fordblks > TRIM_ABOVE {
+                malloc_trim(0);
+            }
         }
     }
 }

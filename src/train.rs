@@ -18,9 +18,9 @@
 
 use crate::adam::Adam;
 use crate::checkpoint::{self, TrainState};
-use crate::config::{AuxDisparity, AuxTranslations, Config, LrSchedule, SmnInput, Supervision, Translator};
+use crate::config::{AuxDisparity, Config, LrSchedule, Reuse, SmnInput, Supervision, Translator};
 use crate::losses::{self, SmnWeights};
-use crate::models::translator::{Dir, GanFakes};
+use crate::models::translator::{Dir, GanFake};
 use crate::models::{Disparities, Networks};
 use crate::pool::ImagePool;
 use crate::rng::Rng;
@@ -43,11 +43,14 @@ pub struct StepReport {
     pub step_peak_mb: [f64; 4],
 }
 
-/// The STN's translations for steps 1-2 and the (flipped) inputs they came from.
+/// The STN's translations for steps 1-2 and the (flipped) inputs they came from: `fake_b` (direction
+/// A, A -> B of the VIS view) with its graph, `fake_a` (direction B) with its graph under
+/// `train.gan_translations = "keep"` and without one under `recompute` (step 2 translates again).
 pub struct GanPass {
     pub a_in: Tensor,
     pub b_in: Tensor,
-    pub fakes: GanFakes,
+    pub fake_b: GanFake,
+    pub fake_a: GanFake,
 }
 
 /// What step 3 leaves for step 4: the disparities and the STN's translations (with their graph when
@@ -237,6 +240,7 @@ impl Trainer {
 
     /// The start of a step's timing (and, under `sync_timing`, of its peak memory).
     fn lap_start(&self) -> Instant {
+        crate::device::trim_heap();
         if self.sync_timing {
             crate::device::reset_peak_rss();
         }
@@ -303,11 +307,16 @@ impl Trainer {
             (rep.step_s[1], rep.step_peak_mb[1]) = self.lap(&mut t0);
         }
         if self.gan.is_none() || !warmup {
-            let smn = self.step_smn(a, b, &mut rep)?;
-            (rep.step_s[2], rep.step_peak_mb[2]) = self.lap(&mut t0);
-            if self.has_aux() && stn_turn {
-                self.step_aux(a, b, &smn, &mut rep)?;
-                (rep.step_s[3], rep.step_peak_mb[3]) = self.lap(&mut t0);
+            if self.has_aux() && stn_turn && self.cfg.train.aux_translations == Reuse::Keep {
+                let [s3, s4] = self.steps_smn_aux_kept(a, b, &mut rep)?;
+                ((rep.step_s[2], rep.step_peak_mb[2]), (rep.step_s[3], rep.step_peak_mb[3])) = (s3, s4);
+            } else {
+                let smn = self.step_smn(a, b, &mut rep)?;
+                (rep.step_s[2], rep.step_peak_mb[2]) = self.lap(&mut t0);
+                if self.has_aux() && stn_turn {
+                    self.step_aux(a, b, &smn, &mut rep)?;
+                    (rep.step_s[3], rep.step_peak_mb[3]) = self.lap(&mut t0);
+                }
             }
         }
         let step = self.step;
@@ -332,15 +341,19 @@ impl Trainer {
         Ok(latest)
     }
 
-    /// The first half of the STN's forward pass for the GAN steps, the translations, on randomly
-    /// flipped inputs (None without an STN); step 2 builds the cycles.
+    /// The STN's translations for the GAN steps, on randomly flipped inputs (None without an STN);
+    /// step 2 builds the cycles and reconstructions.
     pub fn gan_forward(&mut self, a: &Tensor, b: &Tensor) -> Option<GanPass> {
         let stn = self.nets.stn()?;
         let p = self.cfg.train.flip_prob;
         let a_in = random_flip(a, p, &mut self.rng);
         let b_in = random_flip(b, p, &mut self.rng);
-        let fakes = stn.gan_fakes(&a_in, &b_in);
-        Some(GanPass { a_in, b_in, fakes })
+        let fake_b = stn.gan_fake(&a_in, Dir::A);
+        let fake_a = match self.cfg.train.gan_translations {
+            Reuse::Keep => stn.gan_fake(&b_in, Dir::B),
+            Reuse::Recompute => tch::no_grad(|| stn.gan_fake(&b_in, Dir::B)),
+        };
+        Some(GanPass { a_in, b_in, fake_b, fake_a })
     }
 
     /// Step 1: D_A, D_B on L_D, the fakes detached and drawn through the history pools.
@@ -349,8 +362,8 @@ impl Trainer {
             bail!("step 1 needs a translator and its discriminators")
         };
         let (d_a, d_b) = (&nets.d_a, &nets.d_b);
-        let pooled_a = t.pool_a.query(&pass.fakes.fake_a.detach(), &mut self.rng);
-        let pooled_b = t.pool_b.query(&pass.fakes.fake_b.detach(), &mut self.rng);
+        let pooled_a = t.pool_a.query(&pass.fake_a.fake.detach(), &mut self.rng);
+        let pooled_b = t.pool_b.query(&pass.fake_b.fake.detach(), &mut self.rng);
         // Real and fake through each discriminator in one batch (instance norm is per image).
         let n = pass.a_in.size()[0];
         let scores = |d: &crate::models::PatchGan, real: &Tensor, fake: &Tensor| {
@@ -366,9 +379,14 @@ impl Trainer {
     }
 
     /// Step 2: F, G_A, G_B on L_G = lambda_c L_cyc + lambda_r L_rec + lambda_a L_adv, D frozen. L_G
-    /// is a sum over the two directions, which share no graph: each direction's cycle is built, its
-    /// terms differentiated and its graph freed before the other's is built, and one update takes the
-    /// sum of the two gradients (the same gradient as L_G's, with half the GAN graph alive at once).
+    /// is a sum over the two directions, which share no graph: each direction's terms are
+    /// differentiated and its graph freed before the other's is built, and one update takes the sum
+    /// of the two gradients (the same gradient as L_G's). Within a direction the graph is cut at the
+    /// fake: the terms downstream of it (the adversarial term and the cycle) are built on the fake as
+    /// a leaf and differentiated first, which frees their graph and gives the gradient at the fake;
+    /// the fake's own graph then takes that gradient in (as the linear term <fake, gradient>) with the
+    /// reconstruction's. So the cycle's graph and the reconstruction's are never alive at once, and
+    /// under `train.gan_translations = "recompute"` neither is the other direction's translation.
     pub fn step_translators(&mut self, pass: &GanPass, rep: &mut StepReport) -> Result<()> {
         let l = &self.cfg.loss;
         let (Some(nets), Some(t)) = (self.nets.gan.as_ref(), self.gan.as_mut()) else {
@@ -380,22 +398,36 @@ impl Trainer {
         let mut terms: Vec<Vec<(&'static str, Tensor)>> = vec![];
         for dir in [Dir::A, Dir::B] {
             // Direction A: fake NIR judged by D_B, the cycle A -> B -> A and A's reconstruction.
-            let (fake, d, real) = match dir {
-                Dir::A => (&pass.fakes.fake_b, &nets.d_b, &pass.a_in),
-                Dir::B => (&pass.fakes.fake_a, &nets.d_a, &pass.b_in),
+            let (d, real) = match dir {
+                Dir::A => (&nets.d_b, &pass.a_in),
+                Dir::B => (&nets.d_a, &pass.b_in),
             };
-            let (cyc, rec) = stn.cycle(&pass.fakes, dir);
-            let adv = losses::lsgan_g(&d.forward(fake));
-            let cyc = losses::l1(&cyc, real);
-            let mut loss = &adv * l.lambda_a + &cyc * l.lambda_c;
+            let recomputed;
+            let fake = match dir {
+                Dir::A => &pass.fake_b,
+                Dir::B if pass.fake_a.fake_c.requires_grad() => &pass.fake_a,
+                Dir::B => {
+                    recomputed = stn.gan_fake(&pass.b_in, Dir::B);
+                    &recomputed
+                }
+            };
+            let leaf = fake.fake_c.detach().set_requires_grad(true);
+            let adv = losses::lsgan_g(&d.forward(&leaf.to_kind(Kind::Float)));
+            let cyc = losses::l1(&stn.cycle_back(&leaf, dir), real);
+            let downstream = &adv * l.lambda_a + &cyc * l.lambda_c;
+            let (g, at_fake) = t.opt_g.gradients_and_at(&downstream, Some(&leaf), grads);
+            let at_fake = at_fake.expect("the adversarial term reaches the fake");
+            let mut upstream = (&fake.fake_c * &at_fake).sum(fake.fake_c.kind());
             let mut parts = vec![("g_adv", value(&adv)), ("g_cyc", value(&cyc))];
-            if let Some(rec) = rec {
+            let mut total = downstream.detach().copy(); // the terms as reported (written in place below)
+            if let Some(rec) = stn.reconstruction(fake, dir) {
                 let rec = losses::l1(&rec, real);
-                loss = &loss + &rec * l.lambda_r;
+                upstream += &rec * l.lambda_r;
+                total += rec.detach() * l.lambda_r;
                 parts.push(("g_rec", value(&rec)));
             }
-            parts.push(("g", value(&loss)));
-            grads = Some(t.opt_g.gradients(&loss, grads));
+            parts.push(("g", value(&total)));
+            grads = Some(t.opt_g.gradients(&upstream, Some(g)));
             terms.push(parts);
         }
         t.opt_g.step(grads.expect("two directions"));
@@ -407,19 +439,64 @@ impl Trainer {
     }
 
     /// Step 3: the SMN on L_SMN, its inputs and supervision the STN's translations of the unflipped
-    /// views, detached (no gradient reaches the STN).
+    /// views, detached (no gradient reaches the STN). With the auxiliary loss on and
+    /// `train.aux_translations = "keep"` the translations keep their graph for step 4 (`step_aux`),
+    /// in the paper's order; `train_step` runs that case as `steps_smn_aux_kept`.
     pub fn step_smn(&mut self, a: &Tensor, b: &Tensor, rep: &mut StepReport) -> Result<SmnPass> {
-        let keep = self.has_aux() && self.stn_turn() && self.cfg.train.aux_translations == AuxTranslations::Keep;
-        let stn = self.nets.stn().filter(|_| self.needs_translations());
-        let (fake_nir_l, fake_vis_r) = if let Some(stn) = stn {
-            // With the auxiliary loss on and `keep`, keep the graph: step 4 trains the STN through
-            // these outputs (its weights do not change in step 3). Otherwise no graph is built.
-            let run = || stn.translate_both(a, b);
-            let (fb, fa) = if keep { run() } else { tch::no_grad(run) };
-            (Some(fb), Some(fa))
-        } else {
-            (None, None)
-        };
+        let keep = self.has_aux() && self.stn_turn() && self.cfg.train.aux_translations == Reuse::Keep;
+        let (fake_nir_l, fake_vis_r) = self.smn_translations(a, b, keep);
+        self.step_smn_on(a, b, fake_nir_l, fake_vis_r, rep)
+    }
+
+    /// The STN's translations of the unflipped views where the SMN part needs them (None, None
+    /// otherwise), with a graph where `graph` (step 4 trains through them; the STN's weights do not
+    /// change in step 3) and without one otherwise.
+    fn smn_translations(&self, a: &Tensor, b: &Tensor, graph: bool) -> (Option<Tensor>, Option<Tensor>) {
+        match self.nets.stn().filter(|_| self.needs_translations()) {
+            Some(stn) => {
+                let run = || stn.translate_both(a, b);
+                let (fb, fa) = if graph { run() } else { tch::no_grad(run) };
+                (Some(fb), Some(fa))
+            }
+            None => (None, None),
+        }
+    }
+
+    /// Steps 3 and 4 where step 4 trains through step 3's translations (the auxiliary loss on,
+    /// `train.aux_translations = "keep"`), step 4 first. Step 4 needs the translations with their
+    /// graph and the disparities of step 3's forward pass, from before the SMN's update, so the SMN
+    /// makes them here without a graph, step 4 updates the STN (freeing the translation graph), and
+    /// step 3 then runs its forward pass again with a graph on the same (detached) translations: the
+    /// same two updates as in the paper's order, for one more SMN forward pass without a graph, and
+    /// no translation graph alive while the SMN trains. Returns the seconds and peak of (step 3, step
+    /// 4); step 4's include the translation pass.
+    fn steps_smn_aux_kept(&mut self, a: &Tensor, b: &Tensor, rep: &mut StepReport) -> Result<[(f64, f64); 2]> {
+        let mut t0 = self.lap_start();
+        let (fake_nir_l, fake_vis_r) = self.smn_translations(a, b, true);
+        let x = self.smn_input(a, b, fake_nir_l.as_ref(), fake_vis_r.as_ref());
+        let disp = tch::no_grad(|| self.nets.smn.forward(&x));
+        let smn = SmnPass { disp, fake_nir_l, fake_vis_r };
+        // Step 4's terms are reported after step 3's, as in the paper's order.
+        let mut rep4 = StepReport::default();
+        self.aux_step(a, b, &smn, self.opt_s.t + 1, &mut rep4)?;
+        let aux = self.lap(&mut t0);
+        let detached = |t: &Option<Tensor>| t.as_ref().map(|t| t.detach());
+        let (fake_nir_l, fake_vis_r) = (detached(&smn.fake_nir_l), detached(&smn.fake_vis_r));
+        drop(smn);
+        self.step_smn_on(a, b, fake_nir_l, fake_vis_r, rep)?;
+        rep.losses.append(&mut rep4.losses);
+        Ok([self.lap(&mut t0), aux])
+    }
+
+    /// Step 3 on the given translations (see `step_smn`).
+    fn step_smn_on(
+        &mut self,
+        a: &Tensor,
+        b: &Tensor,
+        fake_nir_l: Option<Tensor>,
+        fake_vis_r: Option<Tensor>,
+        rep: &mut StepReport,
+    ) -> Result<SmnPass> {
         let x = self.smn_input(a, b, fake_nir_l.as_ref(), fake_vis_r.as_ref());
         let disp = self.nets.smn.forward(&x);
         let (sup_l, sup_r) = self.supervision(a, b, fake_nir_l.as_ref(), fake_vis_r.as_ref(), &disp)?;
@@ -440,11 +517,17 @@ impl Trainer {
 
     /// Step 4: F, G_A, G_B on the auxiliary loss, the SMN's finest disparity detached (SMN frozen).
     pub fn step_aux(&mut self, a: &Tensor, b: &Tensor, smn: &SmnPass, rep: &mut StepReport) -> Result<()> {
+        self.aux_step(a, b, smn, self.opt_s.t, rep)
+    }
+
+    /// Step 4 with the auxiliary loss's ramp at the SMN's step count `smn_t` (the count after step 3's
+    /// update, whichever of the two runs first).
+    fn aux_step(&mut self, a: &Tensor, b: &Tensor, smn: &SmnPass, smn_t: u64, rep: &mut StepReport) -> Result<()> {
         // `keep`: step 3's translations and their graph; `recompute`: the same translations again, this
         // time with a graph (the weights are step 3's).
         let (fb, fa) = match (self.cfg.train.aux_translations, self.nets.stn(), &smn.fake_nir_l, &smn.fake_vis_r) {
-            (AuxTranslations::Recompute, Some(stn), _, _) => stn.translate_both(a, b),
-            (AuxTranslations::Keep, _, Some(fb), Some(fa)) => (fb.shallow_clone(), fa.shallow_clone()),
+            (Reuse::Recompute, Some(stn), _, _) => stn.translate_both(a, b),
+            (Reuse::Keep, _, Some(fb), Some(fa)) => (fb.shallow_clone(), fa.shallow_clone()),
             _ => bail!("step 4 needs the STN's translations"),
         };
         let (h, w) = (a.size()[2], a.size()[3]);
@@ -454,7 +537,7 @@ impl Trainer {
             (AuxDisparity::Truth, Some(t)) => (t.shallow_clone(), right_of_left(t)),
             (AuxDisparity::Truth, None) => bail!("loss.aux_disparity = \"truth\": this batch has no true disparities"),
         };
-        let alpha = self.cfg.loss.alpha_aux * aux_ramp(self.opt_s.t, self.cfg.loss.aux_ramp);
+        let alpha = self.cfg.loss.alpha_aux * aux_ramp(smn_t, self.cfg.loss.aux_ramp);
         let Some(opt) = self.gan.as_mut().and_then(|g| g.opt_aux.as_mut()) else {
             bail!("step 4 needs the auxiliary loss's optimiser (loss.aux)")
         };

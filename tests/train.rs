@@ -83,8 +83,15 @@ fn each_step_changes_only_the_weights_it_owns() {
 fn step_2_in_two_directions_takes_the_same_step_as_the_joint_generator_loss() {
     // Step 2 differentiates each direction's terms on its own (freeing that graph) and updates once
     // on the sum: the same update as one Adam step on L_G whole, to float rounding.
-    for translator in ["fcyclegan", "cyclegan"] {
-        let cfg = tiny_with(&[&format!("model.translator=\"{translator}\""), "model.stn_colour_path=true"]);
+    // Within a direction the graph is cut at the fake (downstream terms first, then the fake's own
+    // graph with the gradient at it carried in), and under `train.gan_translations = "recompute"` the
+    // B direction translates again: each the same update.
+    for (translator, fakes) in [("fcyclegan", "keep"), ("cyclegan", "keep"), ("fcyclegan", "recompute")] {
+        let cfg = tiny_with(&[
+            &format!("model.translator=\"{translator}\""),
+            "model.stn_colour_path=true",
+            &format!("train.gan_translations=\"{fakes}\""),
+        ]);
         let (mut split, mut joint) = (Trainer::new(&cfg, Device::Cpu, 1), Trainer::new(&cfg, Device::Cpu, 1));
         // The same starting weights in both (initialisation draws from libtorch's global generator,
         // which tests running in parallel share, so two trainers of one seed may differ).
@@ -108,9 +115,80 @@ fn step_2_in_two_directions_takes_the_same_step_as_the_joint_generator_loss() {
 
         let moved = changed(&split.nets.stn_vs, &before);
         let apart = changed(&split.nets.stn_vs, &snapshot(&joint.nets.stn_vs));
-        assert!(moved > 1e-4, "{translator}: step 2 moves the STN ({moved})");
-        assert!(apart < 1e-6, "{translator}: split and joint steps differ by {apart} (moved {moved})");
+        assert!(moved > 1e-4, "{translator}, {fakes}: step 2 moves the STN ({moved})");
+        assert!(apart < 1e-6, "{translator}, {fakes}: split and joint steps differ by {apart} (moved {moved})");
     }
+}
+
+/// Two trainers (of two configs of the same networks) with the same starting weights (initialisation
+/// draws from libtorch's global generator, which tests running in parallel share, so two trainers of
+/// one seed may differ).
+fn twins(cx: &xstereo::config::Config, cy: &xstereo::config::Config) -> (Trainer, Trainer) {
+    let (x, mut y) = (Trainer::new(cx, Device::Cpu, 1), Trainer::new(cy, Device::Cpu, 1));
+    y.nets.stn_vs.copy(&x.nets.stn_vs).unwrap();
+    y.nets.disc_vs.copy(&x.nets.disc_vs).unwrap();
+    y.nets.smn_vs.copy(&x.nets.smn_vs).unwrap();
+    (x, y)
+}
+
+/// The largest difference between the two trainers' weights, over every network.
+fn weights_apart(x: &Trainer, y: &Trainer) -> f64 {
+    let stores = |t: &Trainer| [snapshot(&t.nets.stn_vs), snapshot(&t.nets.disc_vs), snapshot(&t.nets.smn_vs)];
+    let (sx, sy) = (stores(x), stores(y));
+    sx.iter().zip(&sy).flat_map(|(a, b)| a.iter().map(|(k, v)| max_abs_diff(v, &b[k]))).fold(0.0, f64::max)
+}
+
+#[test]
+fn an_iteration_with_step_4_before_step_3s_backward_takes_the_papers_updates() {
+    // `train_step` runs step 4 before the SMN's backward pass where step 4 trains through step 3's
+    // translations (the SMN's disparities made without a graph first): the same four updates, and
+    // the same ramp of the auxiliary loss, as the steps one after the other in the paper's order.
+    let cfg = tiny_with(&["loss.aux_ramp=10", "train.smn_lr_schedule=\"cosine\""]);
+    let (mut x, mut y) = twins(&cfg, &cfg);
+    x.smn_steps = 10;
+    y.smn_steps = 10;
+    let (a, b) = batch();
+    for _ in 0..2 {
+        let before = snapshot(&x.nets.stn_vs);
+        let rx = x.train_step(&a, &b, false).unwrap();
+        let mut ry = StepReport::default();
+        let pass = y.gan_forward(&a, &b).unwrap();
+        y.step_discriminators(&pass, &mut ry).unwrap();
+        y.step_translators(&pass, &mut ry).unwrap();
+        let smn = y.step_smn(&a, &b, &mut ry).unwrap();
+        y.step_aux(&a, &b, &smn, &mut ry).unwrap();
+        assert!(changed(&x.nets.stn_vs, &before) > 1e-4, "the iteration moves the STN");
+        let apart = weights_apart(&x, &y);
+        assert!(apart < 1e-7, "step 4 first and the paper's order differ by {apart}");
+        let names = |r: &StepReport| r.losses.iter().map(|l| l.0).collect::<Vec<_>>();
+        assert_eq!(names(&rx), names(&ry), "the same terms in the same order");
+        let aux = |r: &StepReport| r.losses.iter().find(|l| l.0 == "aux").unwrap().1.double_value(&[]);
+        assert!((aux(&rx) - aux(&ry)).abs() <= 1e-6 * aux(&ry).abs(), "aux {} against {}", aux(&rx), aux(&ry));
+        assert!(rx.step_s[2] > 0.0 && rx.step_s[3] > 0.0, "both steps timed: {:?}", rx.step_s);
+    }
+}
+
+#[test]
+fn recomputing_the_nir_views_translation_for_step_2_takes_the_same_steps() {
+    // `train.gan_translations = "recompute"`: step 1's fake VIS without a graph, step 2's B direction
+    // translating again with one. Steps 1 and 2 update as with the graph kept, to float rounding
+    // (without a graph the residual blocks may take another Winograd form).
+    let keep = tiny_with(&["train.gan_translations=\"keep\""]);
+    let recompute = tiny_with(&["train.gan_translations=\"recompute\""]);
+    let (mut x, mut y) = twins(&keep, &recompute);
+    let (a, b) = batch();
+    let before = snapshot(&x.nets.stn_vs);
+    for t in [&mut x, &mut y] {
+        let mut rep = StepReport::default();
+        let pass = t.gan_forward(&a, &b).unwrap();
+        let kept = t.cfg.train.gan_translations == xstereo::config::Reuse::Keep;
+        assert_eq!(pass.fake_a.fake_c.requires_grad(), kept, "the fake VIS has a graph only where kept");
+        t.step_discriminators(&pass, &mut rep).unwrap();
+        t.step_translators(&pass, &mut rep).unwrap();
+    }
+    let moved = changed(&x.nets.stn_vs, &before);
+    let apart = weights_apart(&x, &y);
+    assert!(moved > 1e-4 && apart < 1e-5 * moved.max(1.0), "keep and recompute differ by {apart} (moved {moved})");
 }
 
 #[test]

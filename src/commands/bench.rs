@@ -187,6 +187,7 @@ pub fn bench_train(
         "infer_passes": passes,
         "translator": cfg.model.translator,
         "precision": cfg.train.precision,
+        "malloc": format!("{:?}", crate::device::malloc_policy()).to_lowercase(),
     }))
 }
 

@@ -174,16 +174,16 @@ pub enum Dir {
     B,
 }
 
-/// The GAN step's translations with their graphs (images in [-1, 1]; `SpectralTranslator::gan_fakes`).
-pub struct GanFakes {
-    /// B -> A of the NIR view and A -> B of the VIS view, in fp32.
-    pub fake_a: Tensor,
-    pub fake_b: Tensor,
-    /// The same in the layers' compute kind, which the cycles translate back.
-    fake_a_c: Tensor,
-    fake_b_c: Tensor,
-    /// F-cycleGAN: F's encodings of the two views, which the reconstructions decode.
-    enc: Option<(Tensor, Tensor)>,
+/// One direction's translation for the GAN steps (`Dir::A`: A -> B of the VIS view, `Dir::B`: B -> A of
+/// the NIR view; images in [-1, 1]), with a graph or without one as the caller runs it
+/// (`SpectralTranslator::gan_fake`).
+pub struct GanFake {
+    /// The translation in fp32, which the discriminators and losses see.
+    pub fake: Tensor,
+    /// The same in the layers' compute kind, which the cycle translates back.
+    pub fake_c: Tensor,
+    /// F-cycleGAN: F's encoding of the input, which the reconstruction decodes.
+    enc: Option<Tensor>,
 }
 
 /// Everything the GAN step needs from one forward pass (images in [-1, 1]).
@@ -297,50 +297,47 @@ impl SpectralTranslator {
         (fp32(&fake_b), fp32(&fake_a))
     }
 
-    /// The first half of the GAN step's forward pass: both translations of the (flipped) inputs, with
-    /// their graphs. Step 1 needs only these; step 2 completes each direction from them (`cycle`), so
-    /// that one direction's graph is freed by its backward pass before the other's is built. F encodes
-    /// the two views in two passes (not one batched pass), so that the two directions share no graph.
-    pub fn gan_fakes(&self, a: &Tensor, b: &Tensor) -> GanFakes {
-        let (a, b) = (self.input(a), self.input(b));
-        let (fake_b, fake_a, enc) = match &self.kind {
+    /// One direction's translation of `x` for the GAN steps: for `Dir::A` the A -> B of the VIS view,
+    /// for `Dir::B` the B -> A of the NIR view (F-cycleGAN keeps F's encoding for the reconstruction).
+    pub fn gan_fake(&self, x: &Tensor, dir: Dir) -> GanFake {
+        let x = self.input(x);
+        let to_b = dir == Dir::A;
+        let (fake_c, enc) = match &self.kind {
             Kind::FCycle { f, g_a, g_b } => {
-                let (x_a, x_b) = (f.forward(&a), f.forward(&b));
-                let fake_b = self.translated(g_b.logits(&x_a), &a, true);
-                let fake_a = self.translated(g_a.logits(&x_b), &b, false);
-                (fake_b, fake_a, Some((x_a, x_b)))
+                let e = f.forward(&x);
+                let g = if to_b { g_b } else { g_a };
+                (self.translated(g.logits(&e), &x, to_b), Some(e))
             }
-            Kind::Cycle { .. } => (self.b_of(&a), self.a_of(&b), None),
+            Kind::Cycle { .. } => (if to_b { self.b_of(&x) } else { self.a_of(&x) }, None),
         };
-        GanFakes { fake_a: fp32(&fake_a), fake_b: fp32(&fake_b), fake_a_c: fake_a, fake_b_c: fake_b, enc }
+        GanFake { fake: fp32(&fake_c), fake_c, enc }
     }
 
-    /// The second half of one direction of the GAN step: for `Dir::A` the cycle A -> B -> A of
-    /// `fakes.fake_b` and (F-cycleGAN) the reconstruction G_A(F(I_A)), for `Dir::B` the same the other
-    /// way. F-cycleGAN batches the cycle and the reconstruction through the decoder they share.
-    pub fn cycle(&self, fakes: &GanFakes, dir: Dir) -> (Tensor, Option<Tensor>) {
-        let (fake, to_b) = match dir {
-            Dir::A => (&fakes.fake_b_c, false),
-            Dir::B => (&fakes.fake_a_c, true),
-        };
-        match (&self.kind, &fakes.enc) {
-            (Kind::FCycle { f, g_a, g_b }, Some((x_a, x_b))) => {
-                let (g, x) = if to_b { (g_b, x_b) } else { (g_a, x_a) };
-                let n = fake.size()[0];
-                let l = g.logits(&Tensor::cat(&[&f.forward(fake), x], 0)); // [cycle; reconstruction]
-                let cyc = self.translated(l.narrow(0, 0, n), fake, to_b);
-                (fp32(&cyc), Some(fp32(&image(&l.narrow(0, n, n)))))
+    /// The cycle of one direction: `fake_c` (that direction's translation, in the compute kind)
+    /// translated back to the spectrum it came from, in fp32.
+    pub fn cycle_back(&self, fake_c: &Tensor, dir: Dir) -> Tensor {
+        fp32(&if dir == Dir::A { self.a_of(fake_c) } else { self.b_of(fake_c) })
+    }
+
+    /// F-cycleGAN's reconstruction of a direction's input, G_A(F(I_A)) for `Dir::A` and G_B(F(I_B))
+    /// for `Dir::B`, decoded from the encoding `fake` kept (no colour path: the same spectrum); None for
+    /// the plain CycleGAN.
+    pub fn reconstruction(&self, fake: &GanFake, dir: Dir) -> Option<Tensor> {
+        match (&self.kind, &fake.enc) {
+            (Kind::FCycle { g_a, g_b, .. }, Some(e)) => {
+                let g = if dir == Dir::A { g_a } else { g_b };
+                Some(fp32(&image(&g.logits(e))))
             }
-            _ => (fp32(&if to_b { self.b_of(fake) } else { self.a_of(fake) }), None),
+            _ => None,
         }
     }
 
     /// The whole forward pass of the GAN step at once (both halves, both directions).
     pub fn gan_forward(&self, a: &Tensor, b: &Tensor) -> GanOutputs {
-        let fakes = self.gan_fakes(a, b);
-        let (cyc_a, rec_a) = self.cycle(&fakes, Dir::A);
-        let (cyc_b, rec_b) = self.cycle(&fakes, Dir::B);
-        GanOutputs { fake_a: fakes.fake_a, fake_b: fakes.fake_b, cyc_a, cyc_b, rec: rec_a.zip(rec_b) }
+        let (fb, fa) = (self.gan_fake(a, Dir::A), self.gan_fake(b, Dir::B));
+        let (cyc_a, cyc_b) = (self.cycle_back(&fb.fake_c, Dir::A), self.cycle_back(&fa.fake_c, Dir::B));
+        let rec = self.reconstruction(&fb, Dir::A).zip(self.reconstruction(&fa, Dir::B));
+        GanOutputs { fake_a: fa.fake, fake_b: fb.fake, cyc_a, cyc_b, rec }
     }
 }
 
