@@ -77,7 +77,7 @@ for line in sys.stdin:
     name, r, same, *modes = line.rstrip("\n").split("\t")
     r, same, p = json.loads(r), json.loads(same), [json.loads(q) for q in modes]
     best = lambda f: min(f(q) for q in p)
-    cell = lambda x, y, unit: f"{x / y:.2f} ({x:.3g} / {y:.3g} {unit})"
+    cell = lambda x, y, unit: f"{x / y:.2f} ({x:.4g} / {y:.4g} {unit})"
     row = [cell(r["iteration_s"], best(lambda q: q["iteration_s"]), "s"), cell(r["infer_s"], best(lambda q: q["infer_s"]), "s"),
            cell(r["peak_rss_mb"], best(lambda q: q["peak_rss_mb"]), "MB")]
     # Steps against the reference in the order xstereo uses (the other orders move passes between

@@ -76,27 +76,28 @@ pub fn set_threads(threads: usize) -> usize {
 /// How the CPU allocator is set (glibc only), from `XSTEREO_MALLOC`, read once.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MallocPolicy {
-    /// Freed large buffers stay in the process heap for reuse, and the free memory is handed back to
-    /// the system at each step boundary of training (`malloc_trim`): the default.
-    Trim,
-    /// Freed large buffers stay in the process heap for reuse, never handed back.
+    /// Freed large buffers stay in the process heap for reuse, never handed back: the default.
     Heap,
+    /// `Heap`, and the free memory handed back to the system at step boundaries of training
+    /// (`trim_heap`): a lower peak for slower steps (at 512x384, 4286 against 4459 MB and 44.0
+    /// against 37.2 s an iteration), for a machine where memory is what runs out.
+    Trim,
     /// glibc's own defaults.
     System,
 }
 
-/// The allocator policy in force: `XSTEREO_MALLOC=trim|heap|system` (unset: `trim`; any other value
+/// The allocator policy in force: `XSTEREO_MALLOC=heap|trim|system` (unset: `heap`; any other value
 /// is named in a warning and the default taken).
 pub fn malloc_policy() -> MallocPolicy {
     static POLICY: std::sync::OnceLock<MallocPolicy> = std::sync::OnceLock::new();
     *POLICY.get_or_init(|| match std::env::var("XSTEREO_MALLOC").as_deref() {
-        Err(_) | Ok("trim") => MallocPolicy::Trim,
-        Ok("heap") => MallocPolicy::Heap,
+        Err(_) | Ok("heap") => MallocPolicy::Heap,
+        Ok("trim") => MallocPolicy::Trim,
         Ok("system") => MallocPolicy::System,
         Ok(other) => {
             // Read before logging is set up (the allocator is set before anything else).
-            eprintln!("warning: XSTEREO_MALLOC={other}: expected trim, heap or system; using trim");
-            MallocPolicy::Trim
+            eprintln!("warning: XSTEREO_MALLOC={other}: expected heap, trim or system; using heap");
+            MallocPolicy::Heap
         }
     })
 }
@@ -131,12 +132,12 @@ pub fn tune_cpu_allocator() {
 
 /// At a step boundary of training, under `MallocPolicy::Trim`: hands the heap's free memory back to
 /// the system (glibc's `malloc_trim(0)`, which releases every free page, not only the heap's top)
-/// where over 768 MB are free (glibc's count, which includes the 256 MB the heap is grown by ahead
-/// of use, not yet resident). What a step frees stays resident under `heap` and is
-/// counted again in the next step's peak wherever that step cannot reuse it in place (a buffer of
-/// another size, or one freed between live ones); trimmed, it costs a page fault when reused. Below
-/// the threshold (the cpu-small preset's steps, where the faults cost 10-20 % of an iteration and the
-/// trim saved 35 MB) the heap is left as it is.
+/// where glibc counts over 768 MB free (its count includes the 256 MB the heap is grown by ahead of
+/// use, not yet resident). What a step frees stays resident under `heap` and is counted again in the
+/// next step's peak wherever that step cannot reuse it in place (a buffer of another size, or one
+/// freed between live ones); trimmed, it costs a page fault when reused. Below the threshold the heap
+/// is left as it is: the cpu-small preset's steps leave 270-650 MB free, where trimming cost 4-65 % of
+/// an iteration in faults and saved 28-43 MB; the paper preset's at 256x192 leave 480-1270 MB.
 pub fn trim_heap() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
