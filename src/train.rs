@@ -9,6 +9,9 @@
 //! every k-th full iteration and step 3 on every one (the paper: k = 1). The STN's inputs are flipped
 //! horizontally with probability flip_prob (each image on its own); the SMN's never (a flip breaks the
 //! stereo geometry).
+//! Where step 4 trains through step 3's translations (`train.aux_translations = "keep"`), it runs
+//! before step 3's backward pass on the same values (the same two updates; see
+//! `Trainer::steps_smn_aux_kept`), so that no translation graph is alive while the SMN trains.
 //! This is the only module that freezes, detaches and steps optimisers.
 //!
 //! No step reads a value back to the host: loss terms stay on the device as detached scalars in the
