@@ -79,6 +79,17 @@ fn each_step_changes_only_the_weights_it_owns() {
     }
 }
 
+/// Two trainers (of two configs of the same networks) with the same starting weights (initialisation
+/// draws from libtorch's global generator, which tests running in parallel share, so two trainers of
+/// one seed may differ).
+fn twins(cx: &xstereo::config::Config, cy: &xstereo::config::Config) -> (Trainer, Trainer) {
+    let (x, mut y) = (Trainer::new(cx, Device::Cpu, 1), Trainer::new(cy, Device::Cpu, 1));
+    y.nets.stn_vs.copy(&x.nets.stn_vs).unwrap();
+    y.nets.disc_vs.copy(&x.nets.disc_vs).unwrap();
+    y.nets.smn_vs.copy(&x.nets.smn_vs).unwrap();
+    (x, y)
+}
+
 #[test]
 fn step_2_in_two_directions_takes_the_same_step_as_the_joint_generator_loss() {
     // Step 2 differentiates each direction's terms on its own (freeing that graph) and updates once
@@ -92,11 +103,7 @@ fn step_2_in_two_directions_takes_the_same_step_as_the_joint_generator_loss() {
             "model.stn_colour_path=true",
             &format!("train.gan_translations=\"{fakes}\""),
         ]);
-        let (mut split, mut joint) = (Trainer::new(&cfg, Device::Cpu, 1), Trainer::new(&cfg, Device::Cpu, 1));
-        // The same starting weights in both (initialisation draws from libtorch's global generator,
-        // which tests running in parallel share, so two trainers of one seed may differ).
-        joint.nets.stn_vs.copy(&split.nets.stn_vs).unwrap();
-        joint.nets.disc_vs.copy(&split.nets.disc_vs).unwrap();
+        let (mut split, mut joint) = twins(&cfg, &cfg);
         let (a, b) = batch();
         let pass = split.gan_forward(&a, &b).unwrap();
         let before = snapshot(&split.nets.stn_vs);
@@ -118,17 +125,6 @@ fn step_2_in_two_directions_takes_the_same_step_as_the_joint_generator_loss() {
         assert!(moved > 1e-4, "{translator}, {fakes}: step 2 moves the STN ({moved})");
         assert!(apart < 1e-6, "{translator}, {fakes}: split and joint steps differ by {apart} (moved {moved})");
     }
-}
-
-/// Two trainers (of two configs of the same networks) with the same starting weights (initialisation
-/// draws from libtorch's global generator, which tests running in parallel share, so two trainers of
-/// one seed may differ).
-fn twins(cx: &xstereo::config::Config, cy: &xstereo::config::Config) -> (Trainer, Trainer) {
-    let (x, mut y) = (Trainer::new(cx, Device::Cpu, 1), Trainer::new(cy, Device::Cpu, 1));
-    y.nets.stn_vs.copy(&x.nets.stn_vs).unwrap();
-    y.nets.disc_vs.copy(&x.nets.disc_vs).unwrap();
-    y.nets.smn_vs.copy(&x.nets.smn_vs).unwrap();
-    (x, y)
 }
 
 /// The largest difference between the two trainers' weights, over every network.
