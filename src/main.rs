@@ -228,6 +228,8 @@ enum BenchWhat {
     Losses,
     /// The residual blocks' convolution and the image head in each of their forms.
     Convs,
+    /// Inference with the Winograd forms off and on, alternating pass by pass (`--iters` passes each).
+    InferForms,
 }
 
 #[derive(Args)]
@@ -753,6 +755,7 @@ fn bench_cmd(g: &Global, a: BenchArgs, threads: usize) -> Result<()> {
         BenchWhat::Train => bench::bench_train(&c, d, g.seed, a.warmup, a.iters, a.infer_passes, threads)?,
         BenchWhat::Losses => bench::bench_losses(d, n, w, h, a.iters, threads),
         BenchWhat::Convs => bench::bench_convs(d, n, c.model.stn_width, w, h, a.iters, threads),
+        BenchWhat::InferForms => bench::bench_infer_forms(&c, d, g.seed, a.iters, threads)?,
     };
     println!("{v}");
     Ok(())

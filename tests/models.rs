@@ -316,7 +316,7 @@ fn an_unknown_winograd_setting_is_named_and_the_default_taken() {
     assert_eq!(forms_from(Some("frozen"), true), (Forms::Frozen, None));
     assert_eq!(forms_from(Some("on"), true), (Forms::On, None));
     assert_eq!(forms_from(Some("off"), false), (Forms::Off, None));
-    assert_eq!(forms_from(None, true), (Forms::Off, None));
+    assert_eq!(forms_from(None, true), (Forms::Frozen, None));
     assert_eq!(forms_from(None, false), (Forms::On, None));
     let (f, w) = forms_from(Some("yes"), false);
     assert_eq!(f, Forms::On);
@@ -325,21 +325,25 @@ fn an_unknown_winograd_setting_is_named_and_the_default_taken() {
 
 #[test]
 fn winograd_forms_compute_the_same_convolution_and_gradients() {
-    use xstereo::models::winograd::{conv3x3_with, kernel_rows, rows, tiles, Forms};
+    use xstereo::models::winograd::{conv3x3_with, kernel_rows, rows, tiles, tiles_4x4, Forms};
     let conv3x3 = |xp: &Tensor, w: &Tensor, b: Option<&Tensor>| conv3x3_with(xp, w, b, Forms::On);
     let d = (Kind::Double, Device::Cpu);
     // Both forms against libtorch's convolution in double precision: forward and the gradients of the
     // input, the kernels and the bias, at batch 1 and 2, non-square, channels in != out.
-    for (n, ci, co, h, w) in [(1, 3, 5, 4, 6), (2, 6, 4, 8, 10)] {
+    // F(4x4, 3x3) (`tiles_4x4`) where the output's sides are multiples of 4.
+    for (n, ci, co, h, w) in [(1, 3, 5, 4, 6), (2, 6, 4, 8, 10), (1, 3, 5, 4, 8), (2, 6, 4, 8, 12)] {
         let xp = Tensor::randn([n, ci, h + 2, w + 2], d).set_requires_grad(true);
         let wt = Tensor::randn([co, ci, 3, 3], d).set_requires_grad(true);
         let b = Tensor::randn([co], d).set_requires_grad(true);
         let want = xp.conv2d(&wt, Some(&b), [1, 1], [0, 0], [1, 1], 1);
         let weight = Tensor::randn_like(&want);
         let want_g = grads(&want, &weight, &[&xp, &wt, &b]);
-        for (name, y) in
-            [("rows", rows(&xp, &kernel_rows(&wt), Some(&b))), ("tiles", tiles(&xp, &kernel_rows(&wt), Some(&b)))]
-        {
+        let mut forms =
+            vec![("rows", rows(&xp, &kernel_rows(&wt), Some(&b))), ("tiles", tiles(&xp, &kernel_rows(&wt), Some(&b)))];
+        if h % 4 == 0 && w % 4 == 0 {
+            forms.push(("tiles_4x4", tiles_4x4(&xp, &wt, Some(&b))));
+        }
+        for (name, y) in forms {
             assert_eq!(y.size(), want.size(), "{name}");
             assert!(max_abs_diff(&y, &want) < 1e-10, "{name} forward differs by {}", max_abs_diff(&y, &want));
             for (g, wg) in grads(&y, &weight, &[&xp, &wt, &b]).iter().zip(&want_g) {
@@ -366,10 +370,19 @@ fn winograd_forms_compute_the_same_convolution_and_gradients() {
     assert!(with_graph.requires_grad());
     assert_eq!(max_abs_diff(&with_graph, &rows(&xp, &kernel_rows(&wt), Some(&b))), 0.0);
     let frozen = tch::no_grad(|| conv3x3(&xp, &wt, Some(&b)));
-    assert_eq!(max_abs_diff(&frozen, &tch::no_grad(|| tiles(&xp, &kernel_rows(&wt), Some(&b)))), 0.0);
-    for y in [&with_graph, &frozen] {
-        assert!(max_abs_diff(y, &plain) < 1e-5 * scale, "differs by {} at scale {scale}", max_abs_diff(y, &plain));
-    }
+    assert!(!frozen.requires_grad());
+    let t44 = tch::no_grad(|| tiles_4x4(&xp, &wt, Some(&b)));
+    assert_eq!(max_abs_diff(&frozen, &t44), 0.0);
+    assert!(max_abs_diff(&with_graph, &plain) < 1e-5 * scale, "rows differ by {}", max_abs_diff(&with_graph, &plain));
+    // F(4x4)'s interpolation points (up to +-2) cost about 20x F(2x2)'s rounding, still ~1e-5 of the scale.
+    assert!(max_abs_diff(&frozen, &plain) < 5e-5 * scale, "tiles_4x4 differ by {}", max_abs_diff(&frozen, &plain));
+    // Output sides even but not multiples of 4: the F(2x2) tile form where no graph is recorded.
+    let xp2 = Tensor::randn([1, 128, 36, 36], f);
+    let plain2 = xp2.conv2d(&wt, Some(&b), [1, 1], [0, 0], [1, 1], 1);
+    let frozen2 = tch::no_grad(|| conv3x3(&xp2, &wt, Some(&b)));
+    assert_eq!(max_abs_diff(&frozen2, &tch::no_grad(|| tiles(&xp2, &kernel_rows(&wt), Some(&b)))), 0.0);
+    let scale2 = plain2.abs().max().double_value(&[]);
+    assert!(max_abs_diff(&frozen2, &plain2) < 1e-5 * scale2, "tiles differ by {}", max_abs_diff(&frozen2, &plain2));
     // `XSTEREO_WINOGRAD=frozen`: the tile form where no graph is recorded, the plain convolution (bit for
     // bit, keeping what it keeps) where one is.
     let recorded = conv3x3_with(&xp, &wt, Some(&b), Forms::Frozen);
@@ -377,4 +390,36 @@ fn winograd_forms_compute_the_same_convolution_and_gradients() {
     assert_eq!(max_abs_diff(&recorded, &plain), 0.0);
     let unrecorded = tch::no_grad(|| conv3x3_with(&xp, &wt, Some(&b), Forms::Frozen));
     assert_eq!(max_abs_diff(&unrecorded, &frozen), 0.0);
+}
+
+#[test]
+fn the_residual_blocks_kernel_transform_is_kept_only_for_weights_used_twice_without_a_graph() {
+    use xstereo::models::winograd::{conv3x3_kept, tiles_4x4, Forms, KernelCache};
+    let f = (Kind::Float, Device::Cpu);
+    let vs = tch::nn::VarStore::new(Device::Cpu);
+    let wt = vs.root().var("w", &[128, 128, 3, 3], tch::nn::Init::Randn { mean: 0.0, stdev: 0.03 });
+    let b = Tensor::randn([128], f);
+    let xp = Tensor::randn([1, 128, 34, 34], f);
+    let cache = KernelCache::default();
+    let run = || tch::no_grad(|| conv3x3_kept(&xp, &wt, Some(&b), Forms::Frozen, Some(&cache)));
+    let first = run();
+    assert!(!cache.holds(), "kept after one pass");
+    let second = run();
+    assert!(cache.holds(), "not kept after two passes with the same weights");
+    assert_eq!(max_abs_diff(&first, &second), 0.0);
+    assert_eq!(max_abs_diff(&run(), &first), 0.0);
+    // A graph recorded: the cache is not read (the row form, with gradients to the weights).
+    let recorded = conv3x3_kept(&xp, &wt, Some(&b), Forms::Frozen, Some(&cache));
+    assert!(recorded.requires_grad());
+    assert!(cache.holds());
+    // An in-place update of the weights (as the optimiser's) is seen: the next pass transforms the new
+    // weights and keeps nothing until they are used again.
+    tch::no_grad(|| {
+        let _ = wt.shallow_clone().g_mul_scalar_(0.5);
+    });
+    let updated = run();
+    assert!(!cache.holds(), "the old transform is still kept");
+    let want = tch::no_grad(|| tiles_4x4(&xp, &wt, Some(&b)));
+    assert_eq!(max_abs_diff(&updated, &want), 0.0);
+    assert!(max_abs_diff(&updated, &first) > 1e-3, "the update was not seen");
 }

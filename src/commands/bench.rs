@@ -188,7 +188,54 @@ pub fn bench_train(
         "translator": cfg.model.translator,
         "precision": cfg.train.precision,
         "malloc": format!("{:?}", crate::device::malloc_policy()).to_lowercase(),
+        "winograd": format!("{:?}", crate::models::winograd::forms()).to_lowercase(),
     }))
+}
+
+/// Inference as `bench` times it (one pair at the run size, translator, SMN, upsampling) with the
+/// Winograd forms off and on (`models::winograd`; where no graph is recorded `frozen` and `on` are the
+/// same), the passes alternating in one process, so that a host whose speed drifts (as shared
+/// machines' do, by 2x within an hour) moves both alike: each setting's median and fastest pass.
+pub fn bench_infer_forms(
+    cfg: &Config,
+    device: Device,
+    seed: u64,
+    passes: usize,
+    threads: usize,
+) -> Result<serde_json::Value> {
+    use crate::models::winograd::{set_forms, Forms};
+    crate::device::tune_for(device);
+    let trainer = Trainer::new(cfg, device, seed);
+    let (rw, rh) = (cfg.data.width, cfg.data.height);
+    let a = Tensor::rand([1, 3, rh, rw], (Kind::Float, device)) * 2.0 - 1.0;
+    let b = Tensor::rand([1, 3, rh, rw], (Kind::Float, device)) * 2.0 - 1.0;
+    let settings = [("off", Forms::Off), ("on", Forms::On)];
+    let mut times: Vec<Vec<f64>> = vec![vec![]; settings.len()];
+    // One untimed pass of each first: the first call at a new shape pays oneDNN's kernel generation.
+    for i in 0..passes.max(1) + 1 {
+        for (k, (_, f)) in settings.iter().enumerate() {
+            set_forms(Some(*f));
+            let t0 = Instant::now();
+            let d = predict(&trainer.nets, cfg, &a, &b);
+            let px = tch::no_grad(|| finest_pixels(&d, rh, rw));
+            let _ = px.to_device(Device::Cpu);
+            if i > 0 {
+                times[k].push(t0.elapsed().as_secs_f64());
+            }
+        }
+    }
+    set_forms(None);
+    let mut out = serde_json::Map::new();
+    for (k, (name, _)) in settings.iter().enumerate() {
+        let fastest = times[k].iter().cloned().fold(f64::INFINITY, f64::min);
+        out.insert(format!("infer_{name}_s"), serde_json::json!(median(&mut times[k])));
+        out.insert(format!("infer_{name}_fastest_s"), serde_json::json!(fastest));
+    }
+    out.insert("size".into(), serde_json::json!(format!("{rw}x{rh}")));
+    out.insert("passes".into(), serde_json::json!(passes.max(1)));
+    out.insert("threads".into(), serde_json::json!(threads));
+    out.insert("device".into(), serde_json::json!(device_name(device)));
+    Ok(serde_json::Value::Object(out))
 }
 
 /// The warper and the SMN loss at `w` x `h`, batch `n`, forward and backward: median seconds.
@@ -281,7 +328,7 @@ pub fn bench_convs(
     threads: usize,
 ) -> serde_json::Value {
     use crate::models::layers::{ch, NarrowConv};
-    use crate::models::winograd::{kernel_rows, rows, tiles};
+    use crate::models::winograd::{kernel_rows, kernels_4x4, rows, tiles, tiles_4x4, tiles_4x4_with};
     use tch::nn::Module;
     let opts = (Kind::Float, device);
     let c = ch(256, width);
@@ -308,6 +355,28 @@ pub fn bench_convs(
             time_forward_backward(device, iters, &ins, &|| tiles(&xp, &kernel_rows(&wt), Some(&b))),
         );
     }
+    // Where no graph is recorded (inference, frozen passes): the forward alone.
+    let no_graph = |f: &dyn Fn() -> Tensor| {
+        let mut t = vec![];
+        for i in 0..iters + 2 {
+            let t0 = Instant::now();
+            let _ = tch::no_grad(f);
+            sync(device);
+            if i >= 2 {
+                t.push(t0.elapsed().as_secs_f64());
+            }
+        }
+        median(&mut t)
+    };
+    let mut unrecorded = vec![("libtorch", no_graph(&|| xp.conv2d(&wt, Some(&b), [1, 1], [0, 0], [1, 1], 1)))];
+    if h % 8 == 0 && w % 8 == 0 {
+        unrecorded.push(("winograd_tiles", no_graph(&|| tiles(&xp, &kernel_rows(&wt), Some(&b)))));
+    }
+    if h % 16 == 0 && w % 16 == 0 {
+        unrecorded.push(("winograd_tiles_4x4", no_graph(&|| tiles_4x4(&xp, &wt, Some(&b)))));
+        let u = tch::no_grad(|| kernels_4x4(&wt));
+        unrecorded.push(("winograd_tiles_4x4_kept_kernels", no_graph(&|| tiles_4x4_with(&xp, &u, Some(&b)))));
+    }
     let vs = tch::nn::VarStore::new(device);
     let c64 = ch(64, width);
     let head = NarrowConv::new(vs.root() / "head", c64, 3, 7, 0);
@@ -315,6 +384,9 @@ pub fn bench_convs(
     let ins = [&x, &head.conv.ws];
     put("head_libtorch", time_forward_backward(device, iters, &ins, &|| head.conv.forward(&x)));
     put("head_narrow_conv", time_forward_backward(device, iters, &ins, &|| head.forward(&x)));
+    for (name, t) in unrecorded {
+        out.insert(format!("res_conv_{name}_no_graph_s"), serde_json::json!(t));
+    }
     out.insert("res_conv_channels".into(), serde_json::json!(c));
     out.insert("size".into(), serde_json::json!(format!("{w}x{h}")));
     out.insert("batch".into(), serde_json::json!(n));

@@ -195,11 +195,17 @@ pub fn ch(c: i64, width: f64) -> i64 {
 pub struct ResBlock {
     conv1: Conv,
     conv2: Conv,
+    /// Each convolution's F(4x4) kernels, kept for inference (`winograd::KernelCache`).
+    kept: [winograd::KernelCache; 2],
 }
 
 impl ResBlock {
     pub fn new(p: nn::Path, c: i64) -> Self {
-        ResBlock { conv1: gauss_conv(&p / "conv1", c, c, 3, 1, 0), conv2: gauss_conv(&p / "conv2", c, c, 3, 1, 0) }
+        ResBlock {
+            conv1: gauss_conv(&p / "conv1", c, c, 3, 1, 0),
+            conv2: gauss_conv(&p / "conv2", c, c, 3, 1, 0),
+            kept: Default::default(),
+        }
     }
 }
 
@@ -211,13 +217,13 @@ impl Module for ResBlock {
     /// transformed input, the ReLU of a recorded graph keeps only a mask.
     fn forward(&self, x: &Tensor) -> Tensor {
         let pad = |t: &Tensor| t.reflection_pad2d([1, 1, 1, 1]);
-        let conv = |c: &Conv, xp: &Tensor| {
+        let conv = |c: &Conv, xp: &Tensor, kept: &winograd::KernelCache| {
             let (w, b) = c.weights_for(xp);
-            winograd::conv3x3(xp, &w, b.as_ref())
+            winograd::conv3x3_cached(xp, &w, b.as_ref(), kept)
         };
-        let y = pad(&instance_norm(&conv(&self.conv1, &pad(x))));
+        let y = pad(&instance_norm(&conv(&self.conv1, &pad(x), &self.kept[0])));
         let y = if y.requires_grad() && winograd::used(&y) { relu_keeping_mask(&y) } else { y.relu() };
-        let y = instance_norm(&conv(&self.conv2, &y));
+        let y = instance_norm(&conv(&self.conv2, &y, &self.kept[1]));
         x + y
     }
 }

@@ -1,22 +1,27 @@
 //! 3x3 stride-1 convolution by Winograd's minimal filtering (Lavin & Gray, "Fast Algorithms for
 //! Convolutional Neural Networks", CVPR 2016), written in libtorch tensor operations so that autograd
 //! differentiates it. The same function as a valid `conv2d` with a 3x3 kernel (up to float rounding),
-//! with fewer multiplications: F(2, 3) turns each 4-row strip d of the input into B^T d, each kernel g
-//! into G g, multiplies the transforms position by position (a product over channels) and folds the
-//! result back with A^T.
+//! with fewer multiplications: F(m, 3) turns each (m+2)-row strip d of the input into B^T d, each
+//! kernel g into G g, multiplies the transforms position by position (a product over channels) and
+//! folds the result back with A^T.
 //!
-//! Two forms, both used on the CPU for the residual blocks' 256-channel convolutions, where libtorch's
-//! direct convolutions already run at this machine's GEMM peak (README, "Speed"):
+//! Three forms for the residual blocks' 256-channel convolutions on the CPU (README, "Speed"):
+//! - `tiles_4x4`, F(4x4, 3x3): 36 multiplications per 4x4 outputs instead of 144, the products over
+//!   channels one grouped 1x1 convolution (oneDNN's). Where no graph is recorded (inference, frozen
+//!   passes) and the output's sides are multiples of 4; the kernels' transform is kept for weights
+//!   that convolve twice without a graph (`KernelCache`: inference, evaluation). On an AMD EPYC with
+//!   AVX-512 (Zen 4) 0.55-0.7x the plain convolution's time with the kernels kept.
 //! - `tiles`, F(2x2, 3x3) in both directions: 16 multiplications per 2x2 outputs instead of 36, 16
 //!   matrix products over channels. Its backward pass needs the transformed input, 4x the input's size.
-//!   About 40 % less time forward + backward; used where no graph is recorded (inference, frozen passes).
+//!   Where no graph is recorded and F(4x4) does not fit, on machines without AVX-512 (rule `On`).
 //! - `rows`, F(2, 3) down the rows and a 1x3 convolution along them: 24 multiplications instead of 36,
 //!   one grouped convolution. It keeps 2x the input (the plain convolution keeps it once: at the
-//!   paper's widths this sets the peak memory above PyTorch's, README "Speed"). About 23 % less time;
-//!   used where a graph is recorded unless `XSTEREO_WINOGRAD=frozen` keeps the plain one there.
+//!   paper's widths this sets the peak memory above PyTorch's, README "Speed"). About 23 % less time
+//!   on an AVX2 EPYC (Zen 1); used where a graph is recorded under rule `On`.
 //!
-//! Elsewhere (few channels, few tiles, odd sizes, CUDA, and CPUs with AVX-512, whose oneDNN kernels
-//! beat both forms: `forms`) the plain convolution is as fast or faster, and `conv3x3` takes it.
+//! Elsewhere (few channels, few tiles, odd sizes, CUDA, and where a graph is recorded on CPUs with
+//! AVX-512, whose oneDNN kernels beat `rows` and `tiles`: `forms`) the plain convolution is as fast or
+//! faster, and `conv3x3` takes it.
 
 use tch::{Device, Kind, Tensor};
 
@@ -40,9 +45,9 @@ pub fn suits(xp: &Tensor) -> bool {
 }
 
 /// Where the Winograd forms are used: nowhere, only in passes that record no graph (inference, frozen
-/// translations: the tile form, which keeps nothing for a backward pass), or also where a graph is
+/// translations: F(4x4) tiles, which keep nothing for a backward pass), or also where a graph is
 /// recorded (the row form, which keeps twice its padded input for the backward pass where the plain
-/// convolution keeps it once).
+/// convolution keeps it once) and F(2x2) tiles where F(4x4) does not fit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Forms {
     Off,
@@ -51,13 +56,22 @@ pub enum Forms {
 }
 
 /// The machine's rule: `XSTEREO_WINOGRAD=on`, `frozen` or `off`, or by default `on` on x86 CPUs without
-/// AVX-512 and `off` elsewhere. Measured both ways: on an AMD EPYC (Zen 1, AVX2) oneDNN's direct 3x3
-/// convolutions ran at the machine's GEMM peak and the forms took the paper preset's iteration to 0.80
-/// of PyTorch's; on an Intel Xeon with AVX-512 and AMX, oneDNN's own kernels are faster (256x192, paper
-/// widths: iteration 9.5 s against 10.3 s, inference 0.66 s against 0.85 s, peak memory 3.5 against
-/// 3.9 GB without the forms).
+/// AVX-512 and `frozen` with it. Measured: on an AMD EPYC (Zen 1, AVX2) oneDNN's direct 3x3
+/// convolutions ran at the machine's GEMM peak and the F(2, 3) forms took the paper preset's
+/// iteration to 0.80 of PyTorch's; on an Intel Xeon with AVX-512 and AMX, oneDNN's own kernels beat
+/// them (256x192, paper widths: iteration 9.5 s against 10.3 s, inference 0.66 s against 0.85 s, peak
+/// memory 3.5 against 3.9 GB without the forms); on an AMD EPYC with AVX-512 (Zen 4) they beat `rows`
+/// and `tiles` too, and F(4x4) with kept kernels beats them where no graph is recorded (inference
+/// 0.59-0.73 s against 0.82-0.93 s at 256x192, `bench --what infer-forms`). F(4x4) was not measured
+/// on the other two machines.
 pub fn forms() -> Forms {
     static F: std::sync::OnceLock<Forms> = std::sync::OnceLock::new();
+    match OVERRIDE.load(std::sync::atomic::Ordering::Relaxed) {
+        1 => return Forms::Off,
+        2 => return Forms::Frozen,
+        3 => return Forms::On,
+        _ => {}
+    }
     *F.get_or_init(|| {
         let (f, warning) = forms_from(std::env::var("XSTEREO_WINOGRAD").ok().as_deref(), cpu_has_avx512());
         if let Some(w) = warning {
@@ -67,10 +81,25 @@ pub fn forms() -> Forms {
     })
 }
 
+/// `set_forms`' setting: 0 none (the machine's rule), 1-3 Off, Frozen, On.
+static OVERRIDE: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
+
+/// Overrides `forms` for the whole process (None: back to the machine's rule). For `bench --what
+/// infer-forms`, which alternates the forms pass by pass within one process.
+pub fn set_forms(f: Option<Forms>) {
+    let v = match f {
+        None => 0,
+        Some(Forms::Off) => 1,
+        Some(Forms::Frozen) => 2,
+        Some(Forms::On) => 3,
+    };
+    OVERRIDE.store(v, std::sync::atomic::Ordering::Relaxed);
+}
+
 /// `forms`' rule as a pure function of the variable's value and the CPU: the forms, and a warning
 /// where the value is none of `on`, `frozen`, `off` (the machine's default is taken then).
 pub fn forms_from(value: Option<&str>, avx512: bool) -> (Forms, Option<String>) {
-    let default = if avx512 { Forms::Off } else { Forms::On };
+    let default = if avx512 { Forms::Frozen } else { Forms::On };
     match value {
         Some("on") => (Forms::On, None),
         Some("frozen") => (Forms::Frozen, None),
@@ -112,19 +141,42 @@ pub fn conv3x3(xp: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
     conv3x3_with(xp, w, b, forms())
 }
 
-/// `conv3x3` under rule `forms`: `tiles` where no graph is recorded and (`On`) `rows` where one is,
-/// wherever a form `suits` the input; otherwise, and elsewhere, the plain convolution.
+/// `conv3x3`, the F(4x4) tile form's kernels from `cache` (the residual blocks').
+pub fn conv3x3_cached(xp: &Tensor, w: &Tensor, b: Option<&Tensor>, cache: &KernelCache) -> Tensor {
+    conv3x3_kept(xp, w, b, forms(), Some(cache))
+}
+
+/// `conv3x3` under rule `forms`.
 pub fn conv3x3_with(xp: &Tensor, w: &Tensor, b: Option<&Tensor>, forms: Forms) -> Tensor {
+    conv3x3_kept(xp, w, b, forms, None)
+}
+
+/// `conv3x3` under rule `forms`, wherever a form `suits` the input: where no graph is recorded
+/// `tiles_4x4` (its kernels from `cache` where one is given) if the output's sides are multiples of 4,
+/// else (`On`) `tiles`; where one is recorded (`On`) `rows`; otherwise, and elsewhere, the plain
+/// convolution.
+pub fn conv3x3_kept(xp: &Tensor, w: &Tensor, b: Option<&Tensor>, forms: Forms, cache: Option<&KernelCache>) -> Tensor {
     let plain = || xp.conv2d(w, b, [1, 1], [0, 0], [1, 1], 1);
     if forms == Forms::Off || !suits(xp) {
         return plain();
     }
-    // G applied down the kernels' rows; the result needs a gradient exactly when a graph is recorded.
-    let g_rows = kernel_rows(w);
-    match (xp.requires_grad() || g_rows.requires_grad(), forms) {
-        (false, _) => tiles(xp, &g_rows, b),
-        (true, Forms::On) => rows(xp, &g_rows, b),
-        (true, _) => plain(),
+    // Whether a graph is recorded: the input needs a gradient, or the kernels do and grad mode is on
+    // (tch does not say whether it is: the product of one tap, 9 values, needs a gradient where it is;
+    // a view would report the kernels' own flag).
+    let recorded = xp.requires_grad() || w.narrow(0, 0, 1).narrow(1, 0, 1).neg().requires_grad();
+    if !recorded && suits_4x4(xp) {
+        let u = match cache {
+            Some(c) => c.kernels(w),
+            None => kernels_4x4(w),
+        };
+        return tiles_4x4_with(xp, &u, b);
+    }
+    match (recorded, forms) {
+        // F(2x2) where F(4x4) does not fit, on machines that take the forms everywhere (without
+        // AVX-512: there F(2x2) was the faster; with it, F(2x2) is slower than oneDNN's own kernels).
+        (false, Forms::On) => tiles(xp, &kernel_rows(w), b),
+        (true, Forms::On) => rows(xp, &kernel_rows(w), b),
+        _ => plain(),
     }
 }
 
@@ -210,5 +262,132 @@ pub fn tiles(xp: &Tensor, g_rows: &Tensor, b: Option<&Tensor>) -> Tensor {
     match b {
         Some(b) => y + b.view([1, co, 1, 1]),
         None => y,
+    }
+}
+
+/// G of F(4, 3): the 3 kernel taps to the 6 transformed positions (interpolation points 0, 1, -1, 2,
+/// -2 and infinity; Lavin & Gray, section 5).
+const G4: [[f64; 3]; 6] = [
+    [1.0 / 4.0, 0.0, 0.0],
+    [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
+    [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
+    [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
+    [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
+    [0.0, 0.0, 1.0],
+];
+
+/// B^T of F(4, 3): the 6 rows of an input tile to its 6 transformed rows.
+const BT4: [[f64; 6]; 6] = [
+    [4.0, 0.0, -5.0, 0.0, 1.0, 0.0],
+    [0.0, -4.0, -4.0, 1.0, 1.0, 0.0],
+    [0.0, 4.0, -4.0, -1.0, 1.0, 0.0],
+    [0.0, -2.0, -1.0, 2.0, 1.0, 0.0],
+    [0.0, 2.0, -1.0, -2.0, 1.0, 0.0],
+    [0.0, 4.0, 0.0, -5.0, 0.0, 1.0],
+];
+
+/// A^T of F(4, 3): the 6 products of a row to its 4 outputs.
+const AT4: [[f64; 6]; 4] = [
+    [1.0, 1.0, 1.0, 1.0, 1.0, 0.0],
+    [0.0, 1.0, -1.0, 2.0, -2.0, 0.0],
+    [0.0, 1.0, 1.0, 4.0, 4.0, 0.0],
+    [0.0, 1.0, -1.0, 8.0, -8.0, 1.0],
+];
+
+/// A small constant matrix as a tensor on `like`'s device, of its kind (held in f64, so that 1/6 and
+/// 1/24 are as exact in double precision as in float).
+fn matrix<const C: usize>(m: &[[f64; C]], like: &Tensor) -> Tensor {
+    Tensor::from_slice(m.as_flattened()).view([m.len() as i64, C as i64]).to(like.device()).to_kind(like.kind())
+}
+
+/// Whether the F(4x4, 3x3) tile form suits the padded input `xp`: as `suits`, with output H and W
+/// multiples of 4.
+pub fn suits_4x4(xp: &Tensor) -> bool {
+    let s = xp.size();
+    suits(xp) && (s[2] - 2) % 4 == 0 && (s[3] - 2) % 4 == 0
+}
+
+/// U = G g G^T of F(4x4, 3x3) for kernels `w` [Co, Ci, 3, 3], as the grouped convolution's kernels
+/// [36 Co, Ci, 1, 1] of `tiles_4x4_with` (position (i, j) of the 6x6 transform at group 6i + j).
+pub fn kernels_4x4(w: &Tensor) -> Tensor {
+    let s = w.size();
+    let (co, ci) = (s[0], s[1]);
+    // One product: (G (x) G) [36, 9] with every kernel flattened row by row, [9, Co Ci].
+    let g = matrix(&G4, w);
+    g.kron(&g).mm(&w.reshape([co * ci, 9]).tr()).view([36 * co, ci, 1, 1])
+}
+
+/// F(4x4, 3x3): `tiles_4x4_with` of the kernels' transform.
+pub fn tiles_4x4(xp: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
+    tiles_4x4_with(xp, &kernels_4x4(w), b)
+}
+
+/// F(4x4, 3x3) of the padded input `xp` with transformed kernels `u` (`kernels_4x4`), for passes that
+/// record no graph: 36 multiplications per 4x4 outputs instead of 144 (a quarter), and its transformed
+/// input and products take 2.25x the input's and output's size (F(2x2)'s take 4x). Laid out for
+/// oneDNN: the input goes channels-last, each 6x6 tile (stride 4) is gathered as [tile, 36, C],
+/// B^T d B of all of them is one product with the 36x36 matrix B^T (x) B^T, the products over
+/// channels are one grouped 1x1 convolution (36 groups, channels-last, the batch folded into the
+/// rows), and A^T m A is one product with A^T (x) A^T. Output H and W multiples of 4 (`suits_4x4`).
+/// Float error about 1e-5 of the output's scale (F(2x2)'s: 5e-7).
+pub fn tiles_4x4_with(xp: &Tensor, u: &Tensor, b: Option<&Tensor>) -> Tensor {
+    let s = xp.size();
+    let (n, ci, hp, wp) = (s[0], s[1], s[2], s[3]);
+    let (h, wd) = (hp - 2, wp - 2);
+    let (th, tw) = (h / 4, wd / 4);
+    let co = u.size()[0] / 36;
+    let p = n * th * tw;
+    // The tiles [P, 36, Ci] (tile rows 4t..4t+5, columns likewise), from the channels-last input.
+    let xc = xp.permute([0, 2, 3, 1]).contiguous();
+    let tiles = xc.as_strided([n, th, tw, 6, 6, ci], [hp * wp * ci, 4 * wp * ci, 4 * ci, wp * ci, ci, 1], None);
+    let bt = matrix(&BT4, xp);
+    let v = bt.kron(&bt).matmul(&tiles.reshape([p, 36, ci]));
+    let m =
+        v.view([1, n * th, tw, 36 * ci]).permute([0, 3, 1, 2]).conv2d(u, None::<&Tensor>, [1, 1], [0, 0], [1, 1], 36);
+    let at = matrix(&AT4, xp);
+    let mut y = at.kron(&at).matmul(&m.permute([0, 2, 3, 1]).reshape([p, 36, co]));
+    if let Some(b) = b {
+        y += b;
+    }
+    y.view([n, th, tw, 4, 4, co]).permute([0, 5, 1, 3, 2, 4]).reshape([n, co, h, wd])
+}
+
+/// One convolution's F(4x4) kernels (`kernels_4x4`), kept once the same weights have convolved twice
+/// without a graph: inference and evaluation reuse them, while training, whose weights change between
+/// its few passes without a graph, computes them each time and keeps nothing (the transform costs
+/// about a quarter of the convolution it serves; kept, they take 36/9 = 4x the weights' memory). The
+/// weights are known by their storage and libtorch's version counter, which every in-place update
+/// (the optimiser's, a checkpoint's load) advances.
+#[derive(Debug, Default)]
+pub struct KernelCache(std::sync::Mutex<CacheState>);
+
+#[derive(Debug, Default)]
+struct CacheState {
+    /// The weights last transformed: storage address, version, kind.
+    seen: Option<(usize, i64, Kind)>,
+    /// Their transform, once they were seen twice.
+    u: Option<Tensor>,
+}
+
+impl KernelCache {
+    /// Whether a transform is kept now.
+    pub fn holds(&self) -> bool {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).u.is_some()
+    }
+
+    /// `kernels_4x4(w)`, from the cache where `w` is the tensor it was made from.
+    pub fn kernels(&self, w: &Tensor) -> Tensor {
+        let key = (w.data_ptr() as usize, w.internal_version(), w.kind());
+        let mut st = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        if st.seen == Some(key) {
+            if let Some(u) = &st.u {
+                return u.shallow_clone();
+            }
+            let u = kernels_4x4(w);
+            st.u = Some(u.shallow_clone());
+            return u;
+        }
+        *st = CacheState { seen: Some(key), u: None };
+        kernels_4x4(w)
     }
 }
