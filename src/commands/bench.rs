@@ -193,9 +193,10 @@ pub fn bench_train(
 }
 
 /// Inference as `bench` times it (one pair at the run size, translator, SMN, upsampling) with the
-/// Winograd forms off and on (`models::winograd`; where no graph is recorded `frozen` and `on` are the
-/// same), the passes alternating in one process, so that a host whose speed drifts (as shared
-/// machines' do, by 2x within an hour) moves both alike: each setting's median and fastest pass.
+/// Winograd forms off and on (`models::winograd`; without a graph `on` takes F(4x4) tiles, or F(2x2)
+/// where the sides are not multiples of 4), the passes alternating in one process, so that a host
+/// whose speed drifts (as shared machines' do, by 2x within an hour) moves both alike: each setting's
+/// median and fastest pass.
 pub fn bench_infer_forms(
     cfg: &Config,
     device: Device,
