@@ -19,9 +19,9 @@
 //!   paper's widths this sets the peak memory above PyTorch's, README "Speed"). About 23 % less time
 //!   on an AVX2 EPYC (Zen 1); used where a graph is recorded under rule `On`.
 //!
-//! Elsewhere (few channels, few tiles, odd sizes, CUDA, and where a graph is recorded on CPUs with
-//! AVX-512, whose oneDNN kernels beat `rows` and `tiles`: `forms`) the plain convolution is as fast or
-//! faster, and `conv3x3` takes it.
+//! Elsewhere (few channels, few tiles, odd sizes, CUDA, and on CPUs with AVX-512 everywhere but
+//! F(4x4): `forms`) the plain convolution is as fast or faster, or was not measured slower, and
+//! `conv3x3` takes it.
 
 use tch::{Device, Kind, Tensor};
 
@@ -60,10 +60,10 @@ pub enum Forms {
 /// convolutions ran at the machine's GEMM peak and the F(2, 3) forms took the paper preset's
 /// iteration to 0.80 of PyTorch's; on an Intel Xeon with AVX-512 and AMX, oneDNN's own kernels beat
 /// them (256x192, paper widths: iteration 9.5 s against 10.3 s, inference 0.66 s against 0.85 s, peak
-/// memory 3.5 against 3.9 GB without the forms); on an AMD EPYC with AVX-512 (Zen 4) they beat `rows`
-/// and `tiles` too, and F(4x4) with kept kernels beats them where no graph is recorded (inference
-/// 0.59-0.73 s against 0.82-0.93 s at 256x192, `bench --what infer-forms`). F(4x4) was not measured
-/// on the other two machines.
+/// memory 3.5 against 3.9 GB without the forms); on an AMD EPYC with AVX-512 (Zen 4) they beat
+/// `tiles` without a graph (`rows` was not measured in a whole iteration there), and F(4x4) with kept
+/// kernels beats them (inference 0.59-0.73 s against 0.82-0.93 s at 256x192, `bench --what
+/// infer-forms`). F(4x4) was not measured on the other two machines.
 pub fn forms() -> Forms {
     static F: std::sync::OnceLock<Forms> = std::sync::OnceLock::new();
     match OVERRIDE.load(std::sync::atomic::Ordering::Relaxed) {
