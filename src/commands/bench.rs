@@ -144,22 +144,16 @@ pub fn bench_train(
         }
     }
     drop(loader);
-    // Inference: one pair at the run size, as `infer` does it (translator where needed, SMN, upsampling).
-    let (rw, rh) = (cfg.data.width, cfg.data.height);
-    let a = Tensor::rand([1, 3, rh, rw], (Kind::Float, device)) * 2.0 - 1.0;
-    let b = Tensor::rand([1, 3, rh, rw], (Kind::Float, device)) * 2.0 - 1.0;
+    let (a, b) = inference_pair(cfg, device);
     let mut inf = vec![];
     crate::device::reset_peak_rss();
     // At least one untimed pass: the first call at a new shape pays oneDNN's kernel generation.
     let inf_warm = warm.max(1);
     let passes = if infer_passes > 0 { infer_passes } else { iters.max(3) };
     for i in 0..inf_warm + passes {
-        let t0 = Instant::now();
-        let d = predict(&trainer.nets, cfg, &a, &b);
-        let px = tch::no_grad(|| finest_pixels(&d, rh, rw));
-        let _ = px.to_device(Device::Cpu);
+        let t = time_inference(&trainer, cfg, &a, &b);
         if i >= inf_warm {
-            inf.push(t0.elapsed().as_secs_f64());
+            inf.push(t);
         }
     }
     let infer_peak = peak_rss_mb();
@@ -192,6 +186,23 @@ pub fn bench_train(
     }))
 }
 
+/// A random VIS/NIR pair in [-1, 1] at the run size, batch 1: what the inference timings translate.
+fn inference_pair(cfg: &Config, device: Device) -> (Tensor, Tensor) {
+    let (w, h) = (cfg.data.width, cfg.data.height);
+    let pair = || Tensor::rand([1, 3, h, w], (Kind::Float, device)) * 2.0 - 1.0;
+    (pair(), pair())
+}
+
+/// Seconds of one inference pass as `infer` runs it (translator where needed, SMN, upsampling to the
+/// full size), the disparity read back to the host.
+fn time_inference(trainer: &Trainer, cfg: &Config, a: &Tensor, b: &Tensor) -> f64 {
+    let t0 = Instant::now();
+    let d = predict(&trainer.nets, cfg, a, b);
+    let px = tch::no_grad(|| finest_pixels(&d, cfg.data.height, cfg.data.width));
+    let _ = px.to_device(Device::Cpu);
+    t0.elapsed().as_secs_f64()
+}
+
 /// Inference as `bench` times it (one pair at the run size, translator, SMN, upsampling) with the
 /// Winograd forms off and on (`models::winograd`; without a graph `on` takes F(4x4) tiles, or F(2x2)
 /// where the sides are not multiples of 4), the passes alternating in one process, so that a host
@@ -207,21 +218,16 @@ pub fn bench_infer_forms(
     use crate::models::winograd::{set_forms, Forms};
     crate::device::tune_for(device);
     let trainer = Trainer::new(cfg, device, seed);
-    let (rw, rh) = (cfg.data.width, cfg.data.height);
-    let a = Tensor::rand([1, 3, rh, rw], (Kind::Float, device)) * 2.0 - 1.0;
-    let b = Tensor::rand([1, 3, rh, rw], (Kind::Float, device)) * 2.0 - 1.0;
+    let (a, b) = inference_pair(cfg, device);
     let settings = [("off", Forms::Off), ("on", Forms::On)];
     let mut times: Vec<Vec<f64>> = vec![vec![]; settings.len()];
     // One untimed pass of each first: the first call at a new shape pays oneDNN's kernel generation.
     for i in 0..passes.max(1) + 1 {
         for (k, (_, f)) in settings.iter().enumerate() {
             set_forms(Some(*f));
-            let t0 = Instant::now();
-            let d = predict(&trainer.nets, cfg, &a, &b);
-            let px = tch::no_grad(|| finest_pixels(&d, rh, rw));
-            let _ = px.to_device(Device::Cpu);
+            let t = time_inference(&trainer, cfg, &a, &b);
             if i > 0 {
-                times[k].push(t0.elapsed().as_secs_f64());
+                times[k].push(t);
             }
         }
     }
@@ -232,7 +238,7 @@ pub fn bench_infer_forms(
         out.insert(format!("infer_{name}_s"), serde_json::json!(median(&mut times[k])));
         out.insert(format!("infer_{name}_fastest_s"), serde_json::json!(fastest));
     }
-    out.insert("size".into(), serde_json::json!(format!("{rw}x{rh}")));
+    out.insert("size".into(), serde_json::json!(format!("{}x{}", cfg.data.width, cfg.data.height)));
     out.insert("passes".into(), serde_json::json!(passes.max(1)));
     out.insert("threads".into(), serde_json::json!(threads));
     out.insert("device".into(), serde_json::json!(device_name(device)));
@@ -292,6 +298,21 @@ pub fn bench_losses(device: Device, n: i64, w: i64, h: i64, iters: usize, thread
         "threads": threads,
         "device": device_name(device),
     })
+}
+
+/// Median seconds of `f` run under `no_grad` (no graph recorded), over `iters` runs after 2 untimed
+/// ones.
+fn time_no_graph(device: Device, iters: usize, f: &dyn Fn() -> Tensor) -> f64 {
+    let mut t = vec![];
+    for i in 0..iters + 2 {
+        let t0 = Instant::now();
+        let _ = tch::no_grad(f);
+        sync(device);
+        if i >= 2 {
+            t.push(t0.elapsed().as_secs_f64());
+        }
+    }
+    median(&mut t)
 }
 
 /// Median seconds of `f`'s forward pass and of its forward + backward (the gradients of `inputs`, of
@@ -357,18 +378,7 @@ pub fn bench_convs(
         );
     }
     // Where no graph is recorded (inference, frozen passes): the forward alone.
-    let no_graph = |f: &dyn Fn() -> Tensor| {
-        let mut t = vec![];
-        for i in 0..iters + 2 {
-            let t0 = Instant::now();
-            let _ = tch::no_grad(f);
-            sync(device);
-            if i >= 2 {
-                t.push(t0.elapsed().as_secs_f64());
-            }
-        }
-        median(&mut t)
-    };
+    let no_graph = |f: &dyn Fn() -> Tensor| time_no_graph(device, iters, f);
     let mut unrecorded = vec![("libtorch", no_graph(&|| xp.conv2d(&wt, Some(&b), [1, 1], [0, 0], [1, 1], 1)))];
     if h % 8 == 0 && w % 8 == 0 {
         unrecorded.push(("winograd_tiles", no_graph(&|| tiles(&xp, &kernel_rows(&wt), Some(&b)))));

@@ -164,7 +164,7 @@ pub fn conv3x3_kept(xp: &Tensor, w: &Tensor, b: Option<&Tensor>, forms: Forms, c
     // (tch does not say whether it is: the product of one tap, 9 values, needs a gradient where it is;
     // a view would report the kernels' own flag).
     let recorded = xp.requires_grad() || w.narrow(0, 0, 1).narrow(1, 0, 1).neg().requires_grad();
-    if !recorded && suits_4x4(xp) {
+    if !recorded && fits_4x4(xp) {
         let u = match cache {
             Some(c) => c.kernels(w),
             None => kernels_4x4(w),
@@ -300,11 +300,11 @@ fn matrix<const C: usize>(m: &[[f64; C]], like: &Tensor) -> Tensor {
     Tensor::from_slice(m.as_flattened()).view([m.len() as i64, C as i64]).to(like.device()).to_kind(like.kind())
 }
 
-/// Whether the F(4x4, 3x3) tile form suits the padded input `xp`: as `suits`, with output H and W
+/// Whether the F(4x4, 3x3) tile form fits a padded input `xp` that `suits` the forms: output H and W
 /// multiples of 4.
-pub fn suits_4x4(xp: &Tensor) -> bool {
+fn fits_4x4(xp: &Tensor) -> bool {
     let s = xp.size();
-    suits(xp) && (s[2] - 2) % 4 == 0 && (s[3] - 2) % 4 == 0
+    (s[2] - 2) % 4 == 0 && (s[3] - 2) % 4 == 0
 }
 
 /// U = G g G^T of F(4x4, 3x3) for kernels `w` [Co, Ci, 3, 3], as the grouped convolution's kernels
@@ -328,7 +328,7 @@ pub fn tiles_4x4(xp: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
 /// oneDNN: the input goes channels-last, each 6x6 tile (stride 4) is gathered as [tile, 36, C],
 /// B^T d B of all of them is one product with the 36x36 matrix B^T (x) B^T, the products over
 /// channels are one grouped 1x1 convolution (36 groups, channels-last, the batch folded into the
-/// rows), and A^T m A is one product with A^T (x) A^T. Output H and W multiples of 4 (`suits_4x4`).
+/// rows), and A^T m A is one product with A^T (x) A^T. Output H and W multiples of 4 (`conv3x3_kept` checks).
 /// Float error about 1e-5 of the output's scale (F(2x2)'s: 5e-7).
 pub fn tiles_4x4_with(xp: &Tensor, u: &Tensor, b: Option<&Tensor>) -> Tensor {
     let s = xp.size();
