@@ -16,11 +16,14 @@ write for this iteration, so that a ratio against it means something:
   fake's own graph with the reconstruction and <fake, gradient at the leaf> (the same gradient; the
   cycle's graph and the reconstruction's are never alive at once). With it, `--fake-a recompute`
   (`train.gan_translations = "recompute"`) makes step 1's fake VIS under torch.no_grad() and step 2's
-  B direction translates again with a graph (one more STN forward; one direction's graph at a time);
+  B direction translates again with a graph after its cycle's graph is freed (one more STN forward;
+  one direction's graph at a time); `--fake-b recompute` does the same for the fake NIR (both:
+  `recompute_both`, the translation's graph and the cycle's never alive at once either);
 - step 3 translates under torch.no_grad() (the SMN sees detached translations); step 4 either keeps
   that pass's graph (`--step4 keep`: the translations are then computed with a graph in step 3, the
   paper's order), recomputes the translations with a graph (`--step4 recompute`, the default: one more
-  STN forward, and no STN graph alive while the SMN runs its forward and backward), or runs first
+  STN forward, no STN graph alive while the SMN runs its forward and backward, and one view's graph
+  at a time in step 4, each view's term differentiated on its own), or runs first
   (`--step4 first`, xstereo's order with `keep`: step 3's translations with a graph, the SMN's
   disparities under torch.no_grad(), step 4, then step 3 on the detached translations: one more SMN
   forward without a graph, and no STN graph alive while the SMN trains);
@@ -298,6 +301,25 @@ class Pool:
         return torch.cat(out, 0)
 
 
+def peak_mb(field="VmHWM"):
+    """This process's peak resident memory since the last `reset_peak` (Linux's VmHWM; None elsewhere),
+    or with field="VmRSS" its resident memory now."""
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(l.split()[1]) / 1024.0 for l in f if l.startswith(field + ":"))
+    except (OSError, StopIteration):
+        return None
+
+
+def reset_peak():
+    """Restarts the peak resident memory at the current one (as xstereo's trainer at each step boundary)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        pass
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--width", type=float, default=1.0)
@@ -318,7 +340,10 @@ def main():
                          "whole after the whole GAN forward (joint)")
     ap.add_argument("--fake-a", choices=["keep", "recompute"], default="keep",
                     help="train.gan_translations: the NIR view's translation for steps 1-2 with its graph, or "
-                         "without one for step 1 and again with one in step 2 (needs --g-backward cut)")
+                         "without one for step 1 and again with one in step 2 after its cycle (needs --g-backward cut)")
+    ap.add_argument("--fake-b", choices=["keep", "recompute"], default="keep",
+                    help="the same for the VIS view's translation (with --fake-a recompute: "
+                         "train.gan_translations = \"recompute_both\")")
     ap.add_argument("--precision", choices=["fp32", "bf16"], default="fp32")
     ap.add_argument("--upsample", choices=["transpose", "resize"], default="transpose", help="model.stn_upsample")
     ap.add_argument("--grey-nir", action="store_true", help="model.grey_nir: G_B outputs one channel, replicated")
@@ -329,8 +354,8 @@ def main():
     ap.add_argument("--nir-fit", type=int, default=-1, help="loss.nir_fit with loss.nir_fit_tile = TILE (0: one map per image; -1: off)")
     ap.add_argument("--infer-only", action="store_true", help="time inference only (no training iterations)")
     a = ap.parse_args()
-    if a.fake_a == "recompute" and a.g_backward != "cut":
-        ap.error("--fake-a recompute needs --g-backward cut")
+    if "recompute" in (a.fake_a, a.fake_b) and a.g_backward != "cut":
+        ap.error("--fake-a / --fake-b recompute need --g-backward cut")
     dev = torch.device(a.device)
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     if dev.type == "cuda":
@@ -362,18 +387,25 @@ def main():
     flip = lambda x: torch.where(torch.rand(x.shape[0], 1, 1, 1, device=x.device) < 0.5, x.flip(3), x)
     unit = lambda x: (x + 1) * 0.5
     times, steps = [], [[], [], [], []]
+    step_peak = [0.0] * 4
+    base_rss = peak_mb("VmRSS")  # the networks, optimisers and pools built, nothing run: the static memory
     cast = torch.autocast(dev.type, dtype=torch.bfloat16, enabled=a.precision == "bf16")
     disc = list(DA.parameters()) + list(DB.parameters())
     for it in range(0 if a.infer_only else a.warmup + a.iters):
         A = torch.rand(a.batch, 3, h, w, device=dev) * 2 - 1
         B = torch.rand(a.batch, 3, h, w, device=dev) * 2 - 1
         sync()
+        reset_peak()
         t0 = time.perf_counter()
         tt = t0
         ai, bi = flip(A), flip(B)
         with cast:
-            xa = F(ai)
-            fb = GB(xa, path(PB, ai))
+            if a.fake_b == "recompute":
+                with torch.no_grad():
+                    xa, fb = None, GB(F(ai), path(PB, ai))
+            else:
+                xa = F(ai)
+                fb = GB(xa, path(PB, ai))
             if a.fake_a == "recompute":
                 with torch.no_grad():
                     xb, fa = None, GA(F(bi), path(PA, bi))
@@ -394,7 +426,7 @@ def main():
         lb = 0.5 * ((sb - 1) ** 2).mean() + 0.5 * (sfb**2).mean()
         (la + lb).backward()
         opt_d.step()
-        sync(); t1 = time.perf_counter(); s1 = t1 - tt; tt = t1
+        sync(); t1 = time.perf_counter(); s1 = t1 - tt; tt = t1; p1 = peak_mb(); reset_peak()
         # Step 2
         for p in disc:
             p.requires_grad_(False)
@@ -410,17 +442,17 @@ def main():
             # fake's own graph with the reconstruction and <fake, that gradient>.
             for D, dirn, real in ((DB, "a", ai), (DA, "b", bi)):
                 with cast:
-                    if dirn == "a":
-                        fake, x, G, back = fb, xa, GA, lambda t: GA(F(t), path(PA, t))
+                    if dirn == "a":  # fake NIR: made by G_B (colour path P_B), reconstruction by G_A
+                        fake, x, G, Gf, Pf, back = fb, xa, GA, GB, PB, lambda t: GA(F(t), path(PA, t))
                     else:
-                        if xb is None:  # --fake-a recompute: this direction's translation again, with a graph
-                            xb = F(bi)
-                            fa = GA(xb, path(PA, bi))
-                        fake, x, G, back = fa, xb, GB, lambda t: GB(F(t), path(PB, t))
+                        fake, x, G, Gf, Pf, back = fa, xb, GB, GA, PA, lambda t: GB(F(t), path(PB, t))
                     leaf = fake.detach().requires_grad_(True)
                     down = ((D(leaf) - 1) ** 2).mean() + 10 * (back(leaf) - real).abs().mean()
                 down.backward()
                 with cast:
+                    if x is None:  # --fake-a / --fake-b recompute: the translation again, with a graph, now
+                        x = F(real)  # that the cycle's graph is freed
+                        fake = Gf(x, path(Pf, real))
                     up = 5 * (G(x) - real).abs().mean() + (fake * leaf.grad).sum()
                 up.backward()
                 del leaf, down, up, fake, x
@@ -439,7 +471,7 @@ def main():
         del xa, xb, fb, fa
         if a.g_backward == "joint":
             del ca, cb, ra, rb
-        sync(); t1 = time.perf_counter(); s2 = t1 - tt; tt = t1
+        sync(); t1 = time.perf_counter(); s2 = t1 - tt; tt = t1; p2 = peak_mb(); reset_peak()
         translate = lambda: (GB(F(A), path(PB, A)), GA(F(B), path(PA, B)))
         inputs = lambda fbl, far: torch.cat([inorm(torch.cat([A, fbl.detach()], 1)), inorm(torch.cat([far.detach(), B], 1))], 1)
 
@@ -469,6 +501,19 @@ def main():
             lx.backward()
             opt_x.step()
 
+        def step4_by_view(disp):
+            # The translations again with a graph, one view at a time: the loss is a sum of one term
+            # per view, so each view's graph is differentiated and freed before the other's is built.
+            opt_x.zero_grad(set_to_none=True)
+            up = lambda d: Fn.interpolate(d.detach(), size=(h, w), mode="bilinear", align_corners=False) * w
+            for k, (G, P, x, other, sign) in enumerate(((GB, PB, A, B, -1), (GA, PA, B, A, 1))):
+                warped, m = warp(other, up(disp[0][:, k:k + 1]), sign)
+                with cast:
+                    fake = G(F(x), path(P, x))
+                (20 * masked_mean((fake - warped).abs(), m)).backward()
+                del fake
+            opt_x.step()
+
         if a.step4 == "first":
             # Step 4 before step 3: the translations with a graph, the SMN's disparities without one,
             # step 4 (freeing the translation graph), then step 3 on the same detached translations
@@ -479,9 +524,9 @@ def main():
                     disp0 = S(inputs(fbl, far))
             step4(fbl, far, disp0)
             fbl, far = fbl.detach(), far.detach()
-            sync(); t1 = time.perf_counter(); s4 = t1 - tt; tt = t1
+            sync(); t1 = time.perf_counter(); s4 = t1 - tt; tt = t1; p4 = peak_mb(); reset_peak()
             step3(fbl, far)
-            sync(); t1 = time.perf_counter(); s3 = t1 - tt
+            sync(); t1 = time.perf_counter(); s3 = t1 - tt; p3 = peak_mb()
         else:
             # Step 3
             with cast:
@@ -491,13 +536,17 @@ def main():
                     with torch.no_grad():
                         fbl, far = translate()
             disp = step3(fbl, far)
-            sync(); t1 = time.perf_counter(); s3 = t1 - tt; tt = t1
+            sync(); t1 = time.perf_counter(); s3 = t1 - tt; tt = t1; p3 = peak_mb(); reset_peak()
             # Step 4
             if a.step4 == "recompute":
-                with cast:
-                    fbl, far = translate()
-            step4(fbl, far, disp)
-            sync(); t1 = time.perf_counter(); s4 = t1 - tt
+                step4_by_view(disp)
+            else:
+                step4(fbl, far, disp)
+            sync(); t1 = time.perf_counter(); s4 = t1 - tt; p4 = peak_mb()
+        # The peak of each step over all iterations, warm-up included (as xstereo's bench).
+        for k, v in enumerate((p1, p2, p3, p4)):
+            if v is not None:
+                step_peak[k] = max(step_peak[k], v)
         if it >= a.warmup:
             times.append(t1 - t0)
             for k, v in enumerate((s1, s2, s3, s4)):
@@ -505,6 +554,7 @@ def main():
     A1 = torch.rand(1, 3, h, w, device=dev) * 2 - 1
     B1 = torch.rand(1, 3, h, w, device=dev) * 2 - 1
     inf = []
+    reset_peak()
     with torch.inference_mode(), cast:
         for it in range(a.warmup + max(3, a.iters)):
             t0 = time.perf_counter()
@@ -516,14 +566,19 @@ def main():
             d.cpu()
             if it >= a.warmup:
                 inf.append(time.perf_counter() - t0)
+    # ru_maxrss alone would miss the steps' peaks: restarting the peak (reset_peak) restarts the
+    # high-water mark getrusage reads too.
+    infer_peak = peak_mb()
     med = lambda v: statistics.median(v) if v else None  # None for the iteration with --infer-only
     print(json.dumps({
         "impl": "pytorch-eager", "torch": torch.__version__,
         "iteration_s": med(times), "steps_s": {"d": med(steps[0]), "g": med(steps[1]), "smn": med(steps[2]), "aux": med(steps[3])},
-        "infer_s": med(inf), "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "infer_s": med(inf), "peak_rss_mb": max([resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, infer_peak or 0.0] + step_peak),
+        "steps_peak_rss_mb": None if a.infer_only else dict(zip(("d", "g", "smn", "aux"), step_peak)),
+        "infer_peak_rss_mb": infer_peak, "base_rss_mb": base_rss,
         "peak_gpu_mib": torch.cuda.max_memory_reserved() / 2**20 if dev.type == "cuda" else None,
         "size": f"{w}x{h}", "batch": a.batch, "threads": torch.get_num_threads(), "device": a.device, "iters": a.iters,
-        "step4": a.step4, "g_backward": a.g_backward, "fake_a": a.fake_a, "precision": a.precision, "upsample": a.upsample, "grey_nir": a.grey_nir,
+        "step4": a.step4, "g_backward": a.g_backward, "fake_a": a.fake_a, "fake_b": a.fake_b, "precision": a.precision, "upsample": a.upsample, "grey_nir": a.grey_nir,
         "colour_path": a.colour_path, "supervision": a.supervision, "nir_fit": a.nir_fit,
     }))
 

@@ -59,6 +59,34 @@ pub enum Reuse {
     Recompute,
 }
 
+/// Which of step 2's translations the GAN forward before step 1 makes with a graph
+/// (`train.gan_translations`); the others are made there without one (step 1 sees them detached
+/// anyway) and made again with one in step 2, each after its direction's downstream terms (the
+/// discriminator's score and the cycle, built on the translation as a leaf) are differentiated, so
+/// that the translation's graph and the cycle's are never alive at once. The same function every way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GanTranslations {
+    /// Both with their graphs, from before step 1 until their direction of step 2.
+    Keep,
+    /// The NIR view's (direction B) made again: one more STN forward with a graph per iteration.
+    Recompute,
+    /// Both made again: two, and in each direction of step 2 only the cycle's graph or only the
+    /// translation's and the reconstruction's alive at a time.
+    RecomputeBoth,
+}
+
+impl GanTranslations {
+    /// Whether the GAN forward keeps direction `b`'s (true) or `a`'s (false) translation's graph.
+    pub fn keeps(self, nir_view: bool) -> bool {
+        match self {
+            GanTranslations::Keep => true,
+            GanTranslations::Recompute => !nir_view,
+            GanTranslations::RecomputeBoth => false,
+        }
+    }
+}
+
 /// How the SMN's learning rate moves over its steps.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -305,12 +333,12 @@ pub struct TrainConfig {
     /// alive while the SMN trains) or `recompute` them in step 4 (one more STN forward, less memory at
     /// step 3). The same function either way.
     pub aux_translations: Reuse,
-    /// The NIR view's translation for steps 1-2: `keep` its graph from before step 1 until step 2's B
-    /// direction (both directions' translation graphs alive while step 2's A direction trains), or
-    /// `recompute` it (step 1's fake VIS made without a graph, step 2's B direction translating again
-    /// with one: one more STN forward, one direction's graph alive at a time in step 2). The same
-    /// function either way.
-    pub gan_translations: Reuse,
+    /// Step 2's translations: `keep` both graphs from before step 1 until their direction of step 2
+    /// (both alive while step 2's A direction trains), `recompute` the NIR view's (step 1's fake VIS
+    /// made without a graph, step 2's B direction translating again with one: one direction's graph
+    /// alive at a time) or `recompute_both` (each direction translating again after its cycle's
+    /// graph is freed: one more STN forward still). See `GanTranslations`.
+    pub gan_translations: GanTranslations,
     /// The translator's steps (1, 2 and 4) run on every this many full iterations (those where the
     /// SMN's step count is a multiple of it); the SMN's step 3 runs on every one. 1: all four steps
     /// every iteration, as the paper. Warm-up iterations always run steps 1-2.
@@ -350,8 +378,8 @@ impl Default for TrainConfig {
             keep_checkpoints: 3,
             val_every: 0,
             precision: Precision::Fp32,
-            aux_translations: Reuse::Keep,
-            gan_translations: Reuse::Recompute,
+            aux_translations: Reuse::Recompute,
+            gan_translations: GanTranslations::RecomputeBoth,
             stn_every: 1,
             dead_smn_rollbacks: 3,
             rollback_clamped: 0.99,

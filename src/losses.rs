@@ -153,7 +153,7 @@ pub fn smn_loss(disp: &Disparities, sup_l: &Tensor, sup_r: &Tensor, wt: &SmnWeig
 /// Auxiliary STN loss, alpha_aux (|G_B(F(I_l)) - omega(I_r, d_l)| + |G_A(F(I_r)) - omega(I_l, d_r)|),
 /// masked to in-view pixels (and to finite disparities). Disparities in pixels of these images, already
 /// detached by the caller. With `lowpass` k > 1 both sides are area-averaged over k x k blocks first,
-/// and a block counts only where all of its pixels are in view.
+/// and a block counts only where all of its pixels are in view. The sum of two `aux_term`s.
 #[allow(clippy::too_many_arguments)]
 pub fn aux_loss(
     fake_nir_left: &Tensor,
@@ -165,17 +165,21 @@ pub fn aux_loss(
     alpha_aux: f64,
     lowpass: i64,
 ) -> Tensor {
-    let term = |fake: &Tensor, other: &Tensor, d: &Tensor, sign: f64| {
-        let valid = d.isfinite().to_kind(Kind::Float);
-        let (warped, mask) = warp(other, &d.nan_to_num(0.0, 0.0, 0.0), sign);
-        let mask = mask * valid;
-        if lowpass > 1 {
-            let pool = |t: &Tensor| t.avg_pool2d([lowpass, lowpass], [lowpass, lowpass], [0, 0], true, true, None);
-            let full = pool(&mask).ge(1.0 - 1e-6).to_kind(Kind::Float);
-            masked_mean(&(pool(fake) - pool(&warped)).abs(), &full)
-        } else {
-            masked_mean(&(fake - warped).abs(), &mask)
-        }
-    };
-    (term(fake_nir_left, right, d_l_px, -1.0) + term(fake_vis_right, left, d_r_px, 1.0)) * alpha_aux
+    (aux_term(fake_nir_left, right, d_l_px, -1.0, lowpass) + aux_term(fake_vis_right, left, d_r_px, 1.0, lowpass))
+        * alpha_aux
+}
+
+/// One view's half of `aux_loss` (without alpha_aux): the masked mean of |fake - omega(other, d)|,
+/// `other` warped by `d` pixels with `sign` (-1: the right view to the left, 1: the left to the right).
+pub fn aux_term(fake: &Tensor, other: &Tensor, d: &Tensor, sign: f64, lowpass: i64) -> Tensor {
+    let valid = d.isfinite().to_kind(Kind::Float);
+    let (warped, mask) = warp(other, &d.nan_to_num(0.0, 0.0, 0.0), sign);
+    let mask = mask * valid;
+    if lowpass > 1 {
+        let pool = |t: &Tensor| t.avg_pool2d([lowpass, lowpass], [lowpass, lowpass], [0, 0], true, true, None);
+        let full = pool(&mask).ge(1.0 - 1e-6).to_kind(Kind::Float);
+        masked_mean(&(pool(fake) - pool(&warped)).abs(), &full)
+    } else {
+        masked_mean(&(fake - warped).abs(), &mask)
+    }
 }

@@ -47,8 +47,8 @@ pub struct StepReport {
 }
 
 /// The STN's translations for steps 1-2 and the (flipped) inputs they came from: `fake_b` (direction
-/// A, A -> B of the VIS view) with its graph, `fake_a` (direction B) with its graph under
-/// `train.gan_translations = "keep"` and without one under `recompute` (step 2 translates again).
+/// A, A -> B of the VIS view) and `fake_a` (direction B), each with its graph or without one as
+/// `train.gan_translations` says (step 2 translates again where there is none).
 pub struct GanPass {
     pub a_in: Tensor,
     pub b_in: Tensor,
@@ -351,11 +351,15 @@ impl Trainer {
         let p = self.cfg.train.flip_prob;
         let a_in = random_flip(a, p, &mut self.rng);
         let b_in = random_flip(b, p, &mut self.rng);
-        let fake_b = stn.gan_fake(&a_in, Dir::A);
-        let fake_a = match self.cfg.train.gan_translations {
-            Reuse::Keep => stn.gan_fake(&b_in, Dir::B),
-            Reuse::Recompute => tch::no_grad(|| stn.gan_fake(&b_in, Dir::B)),
+        let reuse = self.cfg.train.gan_translations;
+        let fake = |x: &Tensor, dir: Dir| {
+            if reuse.keeps(dir == Dir::B) {
+                stn.gan_fake(x, dir)
+            } else {
+                tch::no_grad(|| stn.gan_fake(x, dir))
+            }
         };
+        let (fake_b, fake_a) = (fake(&a_in, Dir::A), fake(&b_in, Dir::B));
         Some(GanPass { a_in, b_in, fake_b, fake_a })
     }
 
@@ -388,8 +392,11 @@ impl Trainer {
     /// fake: the terms downstream of it (the adversarial term and the cycle) are built on the fake as
     /// a leaf and differentiated first, which frees their graph and gives the gradient at the fake;
     /// the fake's own graph then takes that gradient in (as the linear term <fake, gradient>) with the
-    /// reconstruction's. So the cycle's graph and the reconstruction's are never alive at once, and
-    /// under `train.gan_translations = "recompute"` neither is the other direction's translation.
+    /// reconstruction's. So the cycle's graph and the reconstruction's are never alive at once; under
+    /// `train.gan_translations = "recompute"` neither is the other direction's translation, and a
+    /// translation the GAN forward made without a graph is made again with one after its direction's
+    /// downstream graph is freed (under `recompute_both`, both: the translation's graph and the
+    /// cycle's are never alive at once either).
     pub fn step_translators(&mut self, pass: &GanPass, rep: &mut StepReport) -> Result<()> {
         let l = &self.cfg.loss;
         let (Some(nets), Some(t)) = (self.nets.gan.as_ref(), self.gan.as_mut()) else {
@@ -401,18 +408,9 @@ impl Trainer {
         let mut terms: Vec<Vec<(&'static str, Tensor)>> = vec![];
         for dir in [Dir::A, Dir::B] {
             // Direction A: fake NIR judged by D_B, the cycle A -> B -> A and A's reconstruction.
-            let (d, real) = match dir {
-                Dir::A => (&nets.d_b, &pass.a_in),
-                Dir::B => (&nets.d_a, &pass.b_in),
-            };
-            let recomputed;
-            let fake = match dir {
-                Dir::A => &pass.fake_b,
-                Dir::B if pass.fake_a.fake_c.requires_grad() => &pass.fake_a,
-                Dir::B => {
-                    recomputed = stn.gan_fake(&pass.b_in, Dir::B);
-                    &recomputed
-                }
+            let (d, real, fake) = match dir {
+                Dir::A => (&nets.d_b, &pass.a_in, &pass.fake_b),
+                Dir::B => (&nets.d_a, &pass.b_in, &pass.fake_a),
             };
             let leaf = fake.fake_c.detach().set_requires_grad(true);
             let adv = losses::lsgan_g(&d.forward(&leaf.to_kind(Kind::Float)));
@@ -420,6 +418,15 @@ impl Trainer {
             let downstream = &adv * l.lambda_a + &cyc * l.lambda_c;
             let (g, at_fake) = t.opt_g.gradients_and_at(&downstream, Some(&leaf), grads);
             let at_fake = at_fake.expect("the adversarial term reaches the fake");
+            // The translation's own graph: kept from the GAN forward, or made again now that the
+            // downstream graph is freed (`train.gan_translations`).
+            let recomputed;
+            let fake = if fake.fake_c.requires_grad() {
+                fake
+            } else {
+                recomputed = stn.gan_fake(real, dir);
+                &recomputed
+            };
             let mut upstream = (&fake.fake_c * &at_fake).sum(fake.fake_c.kind());
             let mut parts = vec![("g_adv", value(&adv)), ("g_cyc", value(&cyc))];
             let mut total = downstream.detach().copy(); // the terms as reported (written in place below)
@@ -526,13 +533,6 @@ impl Trainer {
     /// Step 4 with the auxiliary loss's ramp at the SMN's step count `smn_t` (the count after step 3's
     /// update, whichever of the two runs first).
     fn aux_step(&mut self, a: &Tensor, b: &Tensor, smn: &SmnPass, smn_t: u64, rep: &mut StepReport) -> Result<()> {
-        // `keep`: step 3's translations and their graph; `recompute`: the same translations again, this
-        // time with a graph (the weights are step 3's).
-        let (fb, fa) = match (self.cfg.train.aux_translations, self.nets.stn(), &smn.fake_nir_l, &smn.fake_vis_r) {
-            (Reuse::Recompute, Some(stn), _, _) => stn.translate_both(a, b),
-            (Reuse::Keep, _, Some(fb), Some(fa)) => (fb.shallow_clone(), fa.shallow_clone()),
-            _ => bail!("step 4 needs the STN's translations"),
-        };
         let (h, w) = (a.size()[2], a.size()[3]);
         let px = |d: Tensor| d.detach().upsample_bilinear2d([h, w], false, None, None) * w as f64;
         let (d_l, d_r) = match (self.cfg.loss.aux_disparity, &self.truth) {
@@ -540,12 +540,29 @@ impl Trainer {
             (AuxDisparity::Truth, Some(t)) => (t.shallow_clone(), right_of_left(t)),
             (AuxDisparity::Truth, None) => bail!("loss.aux_disparity = \"truth\": this batch has no true disparities"),
         };
-        let alpha = self.cfg.loss.alpha_aux * aux_ramp(smn_t, self.cfg.loss.aux_ramp);
+        let (alpha, lowpass) =
+            (self.cfg.loss.alpha_aux * aux_ramp(smn_t, self.cfg.loss.aux_ramp), self.cfg.loss.aux_lowpass);
         let Some(opt) = self.gan.as_mut().and_then(|g| g.opt_aux.as_mut()) else {
             bail!("step 4 needs the auxiliary loss's optimiser (loss.aux)")
         };
-        let loss = losses::aux_loss(&fb, b, &fa, a, &d_l, &d_r, alpha, self.cfg.loss.aux_lowpass);
-        let v = descend(opt, &loss);
+        let v = match (self.cfg.train.aux_translations, self.nets.stn(), &smn.fake_nir_l, &smn.fake_vis_r) {
+            // `recompute`: the same translations again, this time with a graph (the weights are step
+            // 3's), one view at a time: the loss is a sum of one term per view, so each view's
+            // translation graph is made, differentiated and freed before the other's is built, and
+            // one update takes the sum of the two gradients.
+            (Reuse::Recompute, Some(stn), _, _) => {
+                let left = losses::aux_term(&stn.to_b(a), b, &d_l, -1.0, lowpass) * alpha;
+                let grads = opt.gradients(&left, None);
+                let right = losses::aux_term(&stn.to_a(b), a, &d_r, 1.0, lowpass) * alpha;
+                opt.step(opt.gradients(&right, Some(grads)));
+                value(&(left.detach() + right.detach()))
+            }
+            // `keep`: step 3's translations and their graph.
+            (Reuse::Keep, _, Some(fb), Some(fa)) => {
+                descend(opt, &losses::aux_loss(fb, b, fa, a, &d_l, &d_r, alpha, lowpass))
+            }
+            _ => bail!("step 4 needs the STN's translations"),
+        };
         rep.losses.push(("aux", v));
         Ok(())
     }

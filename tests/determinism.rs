@@ -6,6 +6,7 @@ mod common;
 use common::{max_abs_diff, tiny_run, tiny_with};
 use std::collections::HashMap;
 use std::sync::Mutex;
+use tch::nn::Module;
 use tch::{Device, Kind, Tensor};
 use xstereo::checkpoint;
 use xstereo::train::Trainer;
@@ -219,9 +220,14 @@ fn bf16_training_learns_the_varying_field_as_fp32_does() {
 }
 
 #[test]
-fn recomputing_step_4_translations_trains_the_same_weights_as_keeping_their_graph() {
-    // The same seed, batch and two full iterations with train.aux_translations = keep / recompute:
-    // every weight equal up to float rounding (the same function, one more forward pass).
+fn recomputing_step_4_translations_trains_the_same_networks_as_keeping_their_graph() {
+    // The same seed, batch and two full iterations with train.aux_translations = keep / recompute
+    // (one more forward pass, and step 4 one view at a time): the discriminators' and the SMN's
+    // weights equal up to float rounding, and what the STN and the discriminators compute too. Those
+    // two are compared through their outputs: the biases of their convolutions before an instance
+    // norm have a true gradient of zero, so Adam turns the rounding noise of a reordered sum into
+    // steps of the learning rate's size there (5e-4 after two iterations), which the instance norm
+    // then removes.
     let _g = RNG.lock().unwrap_or_else(|e| e.into_inner());
     let (a, b) = constant_disparity_pair(2, 64, 64, 3.0, 0.5);
     let run = |how: &str| {
@@ -234,8 +240,22 @@ fn recomputing_step_4_translations_trains_the_same_weights_as_keeping_their_grap
     };
     let (keep, again) = (run("keep"), run("recompute"));
     for ((name, vs), (_, vs2)) in keep.groups().into_iter().zip(again.groups()) {
+        if name != "smn" {
+            continue;
+        }
         let (v1, v2) = (vs.variables(), vs2.variables());
         let worst = v1.iter().map(|(k, t)| max_abs_diff(t, &v2[k])).fold(0.0, f64::max);
         assert!(worst < 1e-5, "{name}: weights differ by {worst} between keep and recompute");
     }
+    let translate = |n: &xstereo::models::Networks| tch::no_grad(|| n.stn().unwrap().translate_both(&a, &b));
+    let ((fb1, fa1), (fb2, fa2)) = (translate(&keep), translate(&again));
+    let worst = max_abs_diff(&fb1, &fb2).max(max_abs_diff(&fa1, &fa2));
+    assert!(worst < 1e-5, "stn: translations differ by {worst} between keep and recompute");
+    let scores = |n: &xstereo::models::Networks| {
+        let g = n.gan.as_ref().unwrap();
+        tch::no_grad(|| (g.d_a.forward(&a), g.d_b.forward(&b)))
+    };
+    let ((sa1, sb1), (sa2, sb2)) = (scores(&keep), scores(&again));
+    let worst = max_abs_diff(&sa1, &sa2).max(max_abs_diff(&sb1, &sb2));
+    assert!(worst < 1e-5, "disc: scores differ by {worst} between keep and recompute");
 }

@@ -96,8 +96,15 @@ fn step_2_in_two_directions_takes_the_same_step_as_the_joint_generator_loss() {
     // on the sum: the same update as one Adam step on L_G whole, to float rounding.
     // Within a direction the graph is cut at the fake (downstream terms first, then the fake's own
     // graph with the gradient at it carried in), and under `train.gan_translations = "recompute"` the
-    // B direction translates again: each the same update.
-    for (translator, fakes) in [("fcyclegan", "keep"), ("cyclegan", "keep"), ("fcyclegan", "recompute")] {
+    // B direction translates again (under `recompute_both` both, each after its downstream terms):
+    // each the same update.
+    for (translator, fakes) in [
+        ("fcyclegan", "keep"),
+        ("cyclegan", "keep"),
+        ("fcyclegan", "recompute"),
+        ("fcyclegan", "recompute_both"),
+        ("cyclegan", "recompute_both"),
+    ] {
         let cfg = tiny_with(&[
             &format!("model.translator=\"{translator}\""),
             "model.stn_colour_path=true",
@@ -139,7 +146,7 @@ fn an_iteration_with_step_4_before_step_3s_backward_takes_the_papers_updates() {
     // `train_step` runs step 4 before the SMN's backward pass where step 4 trains through step 3's
     // translations (the SMN's disparities made without a graph first): the same four updates, and
     // the same ramp of the auxiliary loss, as the steps one after the other in the paper's order.
-    let cfg = tiny_with(&["loss.aux_ramp=10", "train.smn_lr_schedule=\"cosine\""]);
+    let cfg = tiny_with(&["loss.aux_ramp=10", "train.smn_lr_schedule=\"cosine\"", "train.aux_translations=\"keep\""]);
     let (mut x, mut y) = twins(&cfg, &cfg);
     x.smn_steps = 10;
     y.smn_steps = 10;
@@ -165,26 +172,30 @@ fn an_iteration_with_step_4_before_step_3s_backward_takes_the_papers_updates() {
 }
 
 #[test]
-fn recomputing_the_nir_views_translation_for_step_2_takes_the_same_steps() {
+fn recomputing_step_2s_translations_takes_the_same_steps() {
     // `train.gan_translations = "recompute"`: step 1's fake VIS without a graph, step 2's B direction
-    // translating again with one. Steps 1 and 2 update as with the graph kept, to float rounding
-    // (without a graph the residual blocks may take another Winograd form).
+    // translating again with one; `recompute_both`: both fakes without a graph, each direction of
+    // step 2 translating again after its downstream terms. Steps 1 and 2 update as with the graphs
+    // kept, to float rounding (without a graph the residual blocks may take another Winograd form).
     let keep = tiny_with(&["train.gan_translations=\"keep\""]);
-    let recompute = tiny_with(&["train.gan_translations=\"recompute\""]);
-    let (mut x, mut y) = twins(&keep, &recompute);
-    let (a, b) = batch();
-    let before = snapshot(&x.nets.stn_vs);
-    for t in [&mut x, &mut y] {
-        let mut rep = StepReport::default();
-        let pass = t.gan_forward(&a, &b).unwrap();
-        let kept = t.cfg.train.gan_translations == xstereo::config::Reuse::Keep;
-        assert_eq!(pass.fake_a.fake_c.requires_grad(), kept, "the fake VIS has a graph only where kept");
-        t.step_discriminators(&pass, &mut rep).unwrap();
-        t.step_translators(&pass, &mut rep).unwrap();
+    for other in ["recompute", "recompute_both"] {
+        let cfg = tiny_with(&[&format!("train.gan_translations=\"{other}\"")]);
+        let (mut x, mut y) = twins(&keep, &cfg);
+        let (a, b) = batch();
+        let before = snapshot(&x.nets.stn_vs);
+        for t in [&mut x, &mut y] {
+            let mut rep = StepReport::default();
+            let pass = t.gan_forward(&a, &b).unwrap();
+            let reuse = t.cfg.train.gan_translations;
+            assert_eq!(pass.fake_a.fake_c.requires_grad(), reuse.keeps(true), "{reuse:?}: the fake VIS's graph");
+            assert_eq!(pass.fake_b.fake_c.requires_grad(), reuse.keeps(false), "{reuse:?}: the fake NIR's graph");
+            t.step_discriminators(&pass, &mut rep).unwrap();
+            t.step_translators(&pass, &mut rep).unwrap();
+        }
+        let moved = changed(&x.nets.stn_vs, &before);
+        let apart = weights_apart(&x, &y);
+        assert!(moved > 1e-4 && apart < 1e-5 * moved.max(1.0), "keep and {other} differ by {apart} (moved {moved})");
     }
-    let moved = changed(&x.nets.stn_vs, &before);
-    let apart = weights_apart(&x, &y);
-    assert!(moved > 1e-4 && apart < 1e-5 * moved.max(1.0), "keep and recompute differ by {apart} (moved {moved})");
 }
 
 #[test]

@@ -117,6 +117,8 @@ pub fn bench_train(
     let cfg = &Config { train: TrainConfig { stn_every: 1, ..cfg.train.clone() }, ..cfg.clone() };
     let mut trainer = Trainer::new(cfg, device, seed);
     trainer.sync_timing = true;
+    // The networks, optimisers and pools built, nothing run: the static memory.
+    let base_rss = crate::device::rss_mb();
     let (mut it_s, mut steps): (Vec<f64>, [Vec<f64>; 4]) = (vec![], Default::default());
     let mut wait_s = vec![];
     // The peak resident memory of each step over all iterations (warm-up included: the peak is what
@@ -172,6 +174,7 @@ pub fn bench_train(
         "peak_rss_mb": peak,
         "steps_peak_rss_mb": peaks_obj,
         "infer_peak_rss_mb": infer_peak,
+        "base_rss_mb": base_rss,
         "peak_gpu_mib": gpu.finish(),
         "size": format!("{w}x{h}"),
         "batch": cfg.train.batch,
