@@ -399,19 +399,18 @@ def main():
         t0 = time.perf_counter()
         tt = t0
         ai, bi = flip(A), flip(B)
+        def translation(how, G, P, x):
+            """(F's encoding, the translation) with a graph, or (None, the translation) without one
+            where `how` is "recompute" (step 2 makes it again)."""
+            if how == "recompute":
+                with torch.no_grad():
+                    return None, G(F(x), path(P, x))
+            e = F(x)
+            return e, G(e, path(P, x))
+
         with cast:
-            if a.fake_b == "recompute":
-                with torch.no_grad():
-                    xa, fb = None, GB(F(ai), path(PB, ai))
-            else:
-                xa = F(ai)
-                fb = GB(xa, path(PB, ai))
-            if a.fake_a == "recompute":
-                with torch.no_grad():
-                    xb, fa = None, GA(F(bi), path(PA, bi))
-            else:
-                xb = F(bi)
-                fa = GA(xb, path(PA, bi))
+            xa, fb = translation(a.fake_b, GB, PB, ai)
+            xb, fa = translation(a.fake_a, GA, PA, bi)
             # Each direction's cycle and reconstruction (A -> B -> A and A's, or B's).
             rest_a = lambda: (GA(F(fb), path(PA, fb)), GA(xa))
             rest_b = lambda: (GB(F(fa), path(PB, fa)), GB(xb))

@@ -329,9 +329,10 @@ pub struct TrainConfig {
     pub val_every: u64,
     /// The networks' compute precision (`fp32`, or `bf16` forward passes with fp32 master weights).
     pub precision: Precision,
-    /// Step 4's translations: `keep` the graph of step 3's translation pass (one STN forward, its graph
-    /// alive while the SMN trains) or `recompute` them in step 4 (one more STN forward, less memory at
-    /// step 3). The same function either way.
+    /// Step 4's translations: `keep` the graph of step 3's translation pass (one STN forward; step 4
+    /// then runs before step 3's backward pass) or `recompute` them in step 4 after step 3, one view
+    /// at a time, each view's graph freed before the other's is built (one more STN forward, without
+    /// a graph; the paper preset's). The same function either way.
     pub aux_translations: Reuse,
     /// Step 2's translations: `keep` both graphs from before step 1 until their direction of step 2
     /// (both alive while step 2's A direction trains), `recompute` the NIR view's (step 1's fake VIS
