@@ -69,15 +69,17 @@ pub enum Reuse {
 pub enum GanTranslations {
     /// Both with their graphs, from before step 1 until their direction of step 2.
     Keep,
-    /// The NIR view's (direction B) made again: one more STN forward with a graph per iteration.
+    /// The NIR view's (direction B) made again: one more STN forward (the one without a graph) an
+    /// iteration than `keep`.
     Recompute,
-    /// Both made again: two, and in each direction of step 2 only the cycle's graph or only the
-    /// translation's and the reconstruction's alive at a time.
+    /// Both made again: two more than `keep`, and in each direction of step 2 only the cycle's
+    /// graph or only the translation's and the reconstruction's alive at a time.
     RecomputeBoth,
 }
 
 impl GanTranslations {
-    /// Whether the GAN forward keeps direction `b`'s (true) or `a`'s (false) translation's graph.
+    /// Whether the GAN forward makes the NIR view's translation (`nir_view`, direction B) or the VIS
+    /// view's (direction A) with its graph.
     pub fn keeps(self, nir_view: bool) -> bool {
         match self {
             GanTranslations::Keep => true,
