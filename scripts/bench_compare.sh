@@ -9,10 +9,9 @@
 # (`cut-fab`), as `train.gan_translations` keep / recompute / recompute_both, and the last with step 4
 # after step 3, its translations made again one view at a time (`cut-fab-r`, as
 # `train.aux_translations = "recompute"`). The iteration, inference and peak ratios are taken
-# against the best of the six for that figure (the strongest baseline),
-# the step ratios against the mode in xstereo's
-# order and the config's `train.gan_translations` (the orders move passes between steps, so step
-# times of different orders do not compare).
+# against the best of the six for that figure (the strongest baseline), the step ratios against the
+# mode in xstereo's order and the config's `train.gan_translations` and `train.aux_translations` (the
+# orders move passes between steps, so step times of different orders do not compare).
 # Prints the JSON lines, then a Markdown table of ratios (xstereo / PyTorch; below 1 is faster or smaller).
 # Usage: scripts/bench_compare.sh [--precision fp32|bf16] [--threads N] [CONFIG WxH BATCH [ITERS] [WARMUP]]
 set -euo pipefail

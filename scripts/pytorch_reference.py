@@ -373,6 +373,18 @@ def main():
     # The colour paths (or none): PB(x) is added to G_B's logits of x's translation, PA(x) to G_A's.
     PB, PA = (ColourPath(1 if a.grey_nir else 3), ColourPath(3)) if a.colour_path else (None, None)
     path = lambda P, x: P(x) if P is not None else None
+
+    def translation(how, G, P, x):
+        """(F's encoding, the translation) with a graph, or (None, the translation) without one where
+        `how` is "recompute" (step 2 makes it again)."""
+        if how == "recompute":
+            with torch.no_grad():
+                return None, G(F(x), path(P, x))
+        e = F(x)
+        return e, G(e, path(P, x))
+
+    # A disparity map at the inputs' size, in pixels, detached (step 4's warps).
+    disp_px = lambda d: Fn.interpolate(d.detach(), size=(h, w), mode="bilinear", align_corners=False) * w
     for m in (F, GA, GB, DA, DB, S, PB, PA):
         if m is not None:
             m.to(dev)
@@ -399,15 +411,6 @@ def main():
         t0 = time.perf_counter()
         tt = t0
         ai, bi = flip(A), flip(B)
-        def translation(how, G, P, x):
-            """(F's encoding, the translation) with a graph, or (None, the translation) without one
-            where `how` is "recompute" (step 2 makes it again)."""
-            if how == "recompute":
-                with torch.no_grad():
-                    return None, G(F(x), path(P, x))
-            e = F(x)
-            return e, G(e, path(P, x))
-
         with cast:
             xa, fb = translation(a.fake_b, GB, PB, ai)
             xb, fa = translation(a.fake_a, GA, PA, bi)
@@ -449,9 +452,8 @@ def main():
                     down = ((D(leaf) - 1) ** 2).mean() + 10 * (back(leaf) - real).abs().mean()
                 down.backward()
                 with cast:
-                    if x is None:  # --fake-a / --fake-b recompute: the translation again, with a graph, now
-                        x = F(real)  # that the cycle's graph is freed
-                        fake = Gf(x, path(Pf, real))
+                    if x is None:  # --fake-a / --fake-b recompute: the translation again, with a graph,
+                        x, fake = translation("keep", Gf, Pf, real)  # now that the cycle's graph is freed
                     up = 5 * (G(x) - real).abs().mean() + (fake * leaf.grad).sum()
                 up.backward()
                 del leaf, down, up, fake, x
@@ -492,8 +494,7 @@ def main():
 
         def step4(fbl, far, disp):
             opt_x.zero_grad(set_to_none=True)
-            up = lambda d: Fn.interpolate(d.detach(), size=(h, w), mode="bilinear", align_corners=False) * w
-            dl, dr = up(disp[0][:, 0:1]), up(disp[0][:, 1:2])
+            dl, dr = disp_px(disp[0][:, 0:1]), disp_px(disp[0][:, 1:2])
             wr, ml = warp(B, dl, -1)
             wl, mr = warp(A, dr, 1)
             lx = 20 * (masked_mean((fbl - wr).abs(), ml) + masked_mean((far - wl).abs(), mr))
@@ -504,9 +505,8 @@ def main():
             # The translations again with a graph, one view at a time: the loss is a sum of one term
             # per view, so each view's graph is differentiated and freed before the other's is built.
             opt_x.zero_grad(set_to_none=True)
-            up = lambda d: Fn.interpolate(d.detach(), size=(h, w), mode="bilinear", align_corners=False) * w
             for k, (G, P, x, other, sign) in enumerate(((GB, PB, A, B, -1), (GA, PA, B, A, 1))):
-                warped, m = warp(other, up(disp[0][:, k:k + 1]), sign)
+                warped, m = warp(other, disp_px(disp[0][:, k:k + 1]), sign)
                 with cast:
                     fake = G(F(x), path(P, x))
                 (20 * masked_mean((fake - warped).abs(), m)).backward()
