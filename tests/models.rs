@@ -325,13 +325,14 @@ fn an_unknown_winograd_setting_is_named_and_the_default_taken() {
 
 #[test]
 fn winograd_forms_compute_the_same_convolution_and_gradients() {
-    use xstereo::models::winograd::{conv3x3_with, kernel_rows, rows, tiles, tiles_4x4, Forms};
+    use xstereo::models::winograd::{conv3x3_with, kernel_rows, kernel_rows_4, rows, rows_4, tiles, tiles_4x4, Forms};
     let conv3x3 = |xp: &Tensor, w: &Tensor, b: Option<&Tensor>| conv3x3_with(xp, w, b, Forms::On);
     let d = (Kind::Double, Device::Cpu);
     // Both forms against libtorch's convolution in double precision: forward and the gradients of the
     // input, the kernels and the bias, at batch 1 and 2, non-square, channels in != out.
-    // F(4x4, 3x3) (`tiles_4x4`) where the output's sides are multiples of 4.
-    for (n, ci, co, h, w) in [(1, 3, 5, 4, 6), (2, 6, 4, 8, 10), (1, 3, 5, 4, 8), (2, 6, 4, 8, 12)] {
+    // F(4, 3) down the rows (`rows_4`) where the output's height is a multiple of 4, F(4x4, 3x3)
+    // (`tiles_4x4`) where both sides are.
+    for (n, ci, co, h, w) in [(1, 3, 5, 4, 6), (2, 6, 4, 8, 10), (1, 3, 5, 4, 8), (2, 6, 4, 8, 12), (1, 3, 4, 6, 8)] {
         let xp = Tensor::randn([n, ci, h + 2, w + 2], d).set_requires_grad(true);
         let wt = Tensor::randn([co, ci, 3, 3], d).set_requires_grad(true);
         let b = Tensor::randn([co], d).set_requires_grad(true);
@@ -340,6 +341,9 @@ fn winograd_forms_compute_the_same_convolution_and_gradients() {
         let want_g = grads(&want, &weight, &[&xp, &wt, &b]);
         let mut forms =
             vec![("rows", rows(&xp, &kernel_rows(&wt), Some(&b))), ("tiles", tiles(&xp, &kernel_rows(&wt), Some(&b)))];
+        if h % 4 == 0 {
+            forms.push(("rows_4", rows_4(&xp, &kernel_rows_4(&wt), Some(&b))));
+        }
         if h % 4 == 0 && w % 4 == 0 {
             forms.push(("tiles_4x4", tiles_4x4(&xp, &wt, Some(&b))));
         }
@@ -351,9 +355,10 @@ fn winograd_forms_compute_the_same_convolution_and_gradients() {
             }
         }
     }
-    // conv3x3 (where the machine uses the forms) picks: the plain convolution for few channels or an odd size (bit for bit), the tile form
-    // where no graph is recorded and the row form where one is (each bit for bit, and equal to the plain
-    // convolution up to float rounding).
+    // conv3x3 (where the machine uses the forms) picks: the plain convolution for few channels or an odd
+    // size (bit for bit), the tile form where no graph is recorded and a row form where one is (F(4, 3)
+    // where the output's height is a multiple of 4, F(2, 3) where it is only even; each bit for bit, and
+    // equal to the plain convolution up to float rounding).
     let f = (Kind::Float, Device::Cpu);
     let wt = (Tensor::randn([128, 128, 3, 3], f) * 0.03).set_requires_grad(true);
     let b = Tensor::randn([128], f).set_requires_grad(true);
@@ -368,12 +373,13 @@ fn winograd_forms_compute_the_same_convolution_and_gradients() {
     let scale = plain.abs().max().double_value(&[]);
     let with_graph = conv3x3(&xp, &wt, Some(&b));
     assert!(with_graph.requires_grad());
-    assert_eq!(max_abs_diff(&with_graph, &rows(&xp, &kernel_rows(&wt), Some(&b))), 0.0);
+    assert_eq!(max_abs_diff(&with_graph, &rows_4(&xp, &kernel_rows_4(&wt), Some(&b))), 0.0);
     let frozen = tch::no_grad(|| conv3x3(&xp, &wt, Some(&b)));
     assert!(!frozen.requires_grad());
     let t44 = tch::no_grad(|| tiles_4x4(&xp, &wt, Some(&b)));
     assert_eq!(max_abs_diff(&frozen, &t44), 0.0);
-    assert!(max_abs_diff(&with_graph, &plain) < 1e-5 * scale, "rows differ by {}", max_abs_diff(&with_graph, &plain));
+    // F(4, 3)'s points (up to +-2, in one direction) cost a few times F(2, 3)'s rounding.
+    assert!(max_abs_diff(&with_graph, &plain) < 2e-5 * scale, "rows_4 differ by {}", max_abs_diff(&with_graph, &plain));
     // F(4x4)'s interpolation points (up to +-2) cost about 20x F(2x2)'s rounding, still ~1e-5 of the scale.
     assert!(max_abs_diff(&frozen, &plain) < 5e-5 * scale, "tiles_4x4 differ by {}", max_abs_diff(&frozen, &plain));
     // Output sides even but not multiples of 4: the F(2x2) tile form where no graph is recorded.
@@ -383,6 +389,14 @@ fn winograd_forms_compute_the_same_convolution_and_gradients() {
     assert_eq!(max_abs_diff(&frozen2, &tch::no_grad(|| tiles(&xp2, &kernel_rows(&wt), Some(&b)))), 0.0);
     let scale2 = plain2.abs().max().double_value(&[]);
     assert!(max_abs_diff(&frozen2, &plain2) < 1e-5 * scale2, "tiles differ by {}", max_abs_diff(&frozen2, &plain2));
+    // ... and the F(2, 3) row form where a graph is recorded.
+    let with_graph2 = conv3x3(&xp2, &wt, Some(&b));
+    assert_eq!(max_abs_diff(&with_graph2, &rows(&xp2, &kernel_rows(&wt), Some(&b))), 0.0);
+    assert!(
+        max_abs_diff(&with_graph2, &plain2) < 1e-5 * scale2,
+        "rows differ by {}",
+        max_abs_diff(&with_graph2, &plain2)
+    );
     // `XSTEREO_WINOGRAD=frozen`: the tile form where no graph is recorded, the plain convolution (bit for
     // bit, keeping what it keeps) where one is.
     let recorded = conv3x3_with(&xp, &wt, Some(&b), Forms::Frozen);

@@ -341,7 +341,7 @@ fn time_forward_backward(device: Device, iters: usize, inputs: &[&Tensor], f: &d
 
 /// The residual blocks' 3x3 convolution (at H/4 x W/4 with the STN's 256-channel width) and the
 /// decoders' 7x7 -> 3 image head (at H x W with its 64-channel width) at `width` and batch `n`, in each
-/// of their forms: libtorch's convolution, Winograd's row form and tile form (`models::winograd`), and
+/// of their forms: libtorch's convolution, Winograd's row forms (F(2, 3) and F(4, 3)) and tile forms (`models::winograd`), and
 /// the head as `layers::NarrowConv` runs it. Median seconds forward and forward + backward.
 pub fn bench_convs(
     device: Device,
@@ -353,7 +353,9 @@ pub fn bench_convs(
     threads: usize,
 ) -> serde_json::Value {
     use crate::models::layers::{ch, NarrowConv};
-    use crate::models::winograd::{kernel_rows, kernels_4x4, rows, tiles, tiles_4x4, tiles_4x4_with};
+    use crate::models::winograd::{
+        kernel_rows, kernel_rows_4, kernels_4x4, rows, rows_4, tiles, tiles_4x4, tiles_4x4_with,
+    };
     use tch::nn::Module;
     let opts = (Kind::Float, device);
     let c = ch(256, width);
@@ -374,6 +376,10 @@ pub fn bench_convs(
         put(
             "res_conv_winograd_rows",
             time_forward_backward(device, iters, &ins, &|| rows(&xp, &kernel_rows(&wt), Some(&b))),
+        );
+        put(
+            "res_conv_winograd_rows_4",
+            time_forward_backward(device, iters, &ins, &|| rows_4(&xp, &kernel_rows_4(&wt), Some(&b))),
         );
         put(
             "res_conv_winograd_tiles",

@@ -14,10 +14,15 @@
 //! - `tiles`, F(2x2, 3x3) in both directions: 16 multiplications per 2x2 outputs instead of 36, 16
 //!   matrix products over channels. Its backward pass needs the transformed input, 4x the input's size.
 //!   Where no graph is recorded and F(4x4) does not fit, on machines without AVX-512 (rule `On`).
-//! - `rows`, F(2, 3) down the rows and a 1x3 convolution along them: 24 multiplications instead of 36,
-//!   one grouped convolution. It keeps 2x the input (the plain convolution keeps it once: at the
-//!   paper's widths this sets the peak memory above PyTorch's, README "Speed"). About 23 % less time
-//!   on an AVX2 EPYC (Zen 1); used where a graph is recorded under rule `On`.
+//! - `rows_4`, F(4, 3) down the rows and a 1x3 convolution along them: 18 multiplications per 4x1
+//!   outputs instead of 36, one grouped convolution (6 groups). It keeps 1.5x the input for the
+//!   backward pass (the plain convolution keeps it once). Used where a graph is recorded under rule
+//!   `On` and the output's height is a multiple of 4: forward and backward 0.68-0.71x the plain
+//!   convolution's time and 0.82-0.83x `rows`' on an AVX2 EPYC (Zen 3; `bench --what convs`).
+//! - `rows`, F(2, 3) down the rows and a 1x3 convolution along them: 12 multiplications per 2x1
+//!   outputs instead of 18 (4 groups). It keeps 2x the input. About 23 % less time than the plain
+//!   convolution on an AVX2 EPYC (Zen 1), 14-18 % on a Zen 3; used where a graph is recorded under
+//!   rule `On` and the output's height is even but not a multiple of 4.
 //!
 //! Elsewhere (few channels, few tiles, odd sizes, CUDA, and on CPUs with AVX-512 everywhere but
 //! F(4x4): `forms`) the plain convolution is as fast or faster, or was not measured slower, and
@@ -46,8 +51,8 @@ pub fn suits(xp: &Tensor) -> bool {
 
 /// Where the Winograd forms are used: nowhere, only in passes that record no graph (inference, frozen
 /// translations: F(4x4) tiles, which keep nothing for a backward pass), or also where a graph is
-/// recorded (the row form, which keeps twice its padded input for the backward pass where the plain
-/// convolution keeps it once) and F(2x2) tiles where F(4x4) does not fit.
+/// recorded (the row forms, which keep 1.5x or 2x their padded input for the backward pass where the
+/// plain convolution keeps it once) and F(2x2) tiles where F(4x4) does not fit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Forms {
     Off,
@@ -153,8 +158,8 @@ pub fn conv3x3_with(xp: &Tensor, w: &Tensor, b: Option<&Tensor>, forms: Forms) -
 
 /// `conv3x3` under rule `forms`, wherever a form `suits` the input: where no graph is recorded
 /// `tiles_4x4` (its kernels from `cache` where one is given) if the output's sides are multiples of 4,
-/// else (`On`) `tiles`; where one is recorded (`On`) `rows`; otherwise, and elsewhere, the plain
-/// convolution.
+/// else (`On`) `tiles`; where one is recorded (`On`) `rows_4` if the output's height is a multiple of
+/// 4, else `rows`; otherwise, and elsewhere, the plain convolution.
 pub fn conv3x3_kept(xp: &Tensor, w: &Tensor, b: Option<&Tensor>, forms: Forms, cache: Option<&KernelCache>) -> Tensor {
     let plain = || xp.conv2d(w, b, [1, 1], [0, 0], [1, 1], 1);
     if forms == Forms::Off || !suits(xp) {
@@ -175,6 +180,7 @@ pub fn conv3x3_kept(xp: &Tensor, w: &Tensor, b: Option<&Tensor>, forms: Forms, c
         // F(2x2) where F(4x4) does not fit, on machines that take the forms everywhere (without
         // AVX-512: there F(2x2) was the faster; with it, F(2x2) is slower than oneDNN's own kernels).
         (false, Forms::On) => tiles(xp, &kernel_rows(w), b),
+        (true, Forms::On) if fits_rows_4(xp) => rows_4(xp, &kernel_rows_4(w), b),
         (true, Forms::On) => rows(xp, &kernel_rows(w), b),
         _ => plain(),
     }
@@ -230,6 +236,56 @@ pub fn rows(xp: &Tensor, g_rows: &Tensor, b: Option<&Tensor>) -> Tensor {
     let m = t.conv2d(&g_rows.reshape([4 * co, ci, 1, 3]), bias.as_ref(), [1, 1], [0, 0], [1, 1], 4);
     let m = m.view([n, 4, co, h / 2, wd]).unbind(1);
     Tensor::stack(&output_transform([&m[0], &m[1], &m[2], &m[3]]), 3).reshape([n, co, h, wd])
+}
+
+/// G of F(4, 3) as a [6, 3] tensor on `like`'s device, of its kind.
+fn g4_matrix(like: &Tensor) -> Tensor {
+    matrix(&G4, like)
+}
+
+/// G g of F(4, 3) for every kernel, down its rows: [6, Co, Ci, 3] (transformed row position first).
+pub fn kernel_rows_4(w: &Tensor) -> Tensor {
+    let s = w.size();
+    g4_matrix(w).mm(&w.permute([2, 0, 1, 3]).reshape([3, -1])).view([6, s[0], s[1], 3])
+}
+
+/// Whether the output's height is a multiple of 4 (`rows_4` fits).
+fn fits_rows_4(xp: &Tensor) -> bool {
+    (xp.size()[2] - 2) % 4 == 0
+}
+
+/// F(4, 3) down the rows of `xp`, then for each of the 6 transformed row positions a 1x3 convolution
+/// along the rows by that position's kernels `g_rows` ([6, Co, Ci, 3], from `kernel_rows_4`), the six as
+/// one grouped convolution: 18 multiplications per 4x1 outputs instead of 36 (`rows`: 12 per 2x1), and
+/// its transformed input, which the backward pass keeps, 1.5x the input (`rows`: 2x; the plain
+/// convolution keeps the input once). Output height a multiple of 4 (`conv3x3_kept` checks). B^T and
+/// A^T as `BT4` and `AT4`, factored (Lavin & Gray): rows d0..d5 of each 6-row tile (stride 4) to
+/// 4 d0 - 5 d2 + d4, (d4 - 4 d2) +- (d3 - 4 d1), (d4 - d2) +- 2 (d3 - d1), 4 d1 - 5 d3 + d5.
+pub fn rows_4(xp: &Tensor, g_rows: &Tensor, b: Option<&Tensor>) -> Tensor {
+    let s = xp.size();
+    let (n, ci, h, wd) = (s[0], s[1], s[2] - 2, s[3] - 2);
+    let th = h / 4;
+    let co = g_rows.size()[1];
+    let d: Vec<Tensor> = (0..6).map(|k| xp.slice(2, k, k + 4 * th - 3, 4)).collect();
+    let (p, q) = (&d[4] - &d[2] * 4.0, &d[3] - &d[1] * 4.0);
+    let (r, u) = (&d[4] - &d[2], (&d[3] - &d[1]) * 2.0);
+    let t = Tensor::stack(
+        &[&d[0] * 4.0 - &d[2] * 5.0 + &d[4], &p + &q, &p - &q, &r + &u, &r - &u, &d[1] * 4.0 - &d[3] * 5.0 + &d[5]],
+        1,
+    )
+    .view([n, 6 * ci, th, wd + 2]);
+    // Every output of A^T takes m1 with coefficient 1, so the bias rides on position 1's convolution.
+    let bias = b.map(|b| {
+        let z = b.zeros_like();
+        Tensor::cat(&[&z, b, &z, &z, &z, &z], 0)
+    });
+    let m = t.conv2d(&g_rows.reshape([6 * co, ci, 1, 3]), bias.as_ref(), [1, 1], [0, 0], [1, 1], 6);
+    let m = m.view([n, 6, co, th, wd]).unbind(1);
+    // A^T: with a = m1 + m2, c = m3 + m4 and their differences e, f: m0 + a + c, e + 2f, a + 4c, e + 8f + m5.
+    let (a, c) = (&m[1] + &m[2], &m[3] + &m[4]);
+    let (e, f) = (&m[1] - &m[2], &m[3] - &m[4]);
+    let y = [&m[0] + &a + &c, &e + &f * 2.0, &a + &c * 4.0, &e + &f * 8.0 + &m[5]];
+    Tensor::stack(&y, 3).reshape([n, co, h, wd])
 }
 
 /// F(2x2, 3x3): B^T over the rows of each 4x4 tile and then over its columns, the 16 positions' products
