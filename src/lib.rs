@@ -5,11 +5,12 @@
 //!
 //! Layers, top to bottom: `commands/` (ablate, bench, simulate, summary: front-ends over the rest);
 //! `run` (the training loop), `validate`, `infer`, `eval`, `outputs`; `train` (the four optimisation
-//! steps), `adam`, `pool`; `models/` (one file per network), `warp`, `losses` and `colour_fit` (pure
+//! steps), `adam`, `pool`, `autograd` (nodes with Rust passes); `models/` (one file per network), `warp`, `losses` and `colour_fit` (pure
 //! tensor functions); `data/` (datasets, loader, procedural scenes), `checkpoint` (run folders and
 //! checkpoints), `io`, `draw`, `config`, `device`, `rng`.
 
 pub mod adam;
+pub mod autograd;
 pub mod checkpoint;
 pub mod colour_fit;
 pub mod commands;

@@ -325,7 +325,9 @@ fn an_unknown_winograd_setting_is_named_and_the_default_taken() {
 
 #[test]
 fn winograd_forms_compute_the_same_convolution_and_gradients() {
-    use xstereo::models::winograd::{conv3x3_with, kernel_rows, kernel_rows_4, rows, rows_4, tiles, tiles_4x4, Forms};
+    use xstereo::models::winograd::{
+        conv3x3_with, kernel_rows, kernel_rows_4, rows, rows_4, tiles, tiles_4x4, weight_grad_4x4, Forms,
+    };
     let conv3x3 = |xp: &Tensor, w: &Tensor, b: Option<&Tensor>| conv3x3_with(xp, w, b, Forms::On);
     let d = (Kind::Double, Device::Cpu);
     // Both forms against libtorch's convolution in double precision: forward and the gradients of the
@@ -346,6 +348,20 @@ fn winograd_forms_compute_the_same_convolution_and_gradients() {
         }
         if h % 4 == 0 && w % 4 == 0 {
             forms.push(("tiles_4x4", tiles_4x4(&xp, &wt, Some(&b))));
+        }
+        if h % 4 == 0 && w % 4 == 0 {
+            // F(4x4)'s kernel and bias gradients (no graph) against autograd's of the plain convolution.
+            let (gw, gb) = tch::no_grad(|| weight_grad_4x4(&weight, &xp.detach()));
+            assert!(
+                max_abs_diff(&gw, &want_g[1]) < 1e-10,
+                "weight_grad_4x4 differs by {}",
+                max_abs_diff(&gw, &want_g[1])
+            );
+            assert!(
+                max_abs_diff(&gb, &want_g[2]) < 1e-10,
+                "its bias gradient differs by {}",
+                max_abs_diff(&gb, &want_g[2])
+            );
         }
         for (name, y) in forms {
             assert_eq!(y.size(), want.size(), "{name}");
@@ -436,4 +452,61 @@ fn the_residual_blocks_kernel_transform_is_kept_only_for_weights_used_twice_with
     let want = tch::no_grad(|| tiles_4x4(&xp, &wt, Some(&b)));
     assert_eq!(max_abs_diff(&updated, &want), 0.0);
     assert!(max_abs_diff(&updated, &first) > 1e-3, "the update was not seen");
+}
+
+#[test]
+fn the_lean_residual_block_has_the_layers_function_and_gradients() {
+    use xstereo::models::layers::ResBlock;
+    use xstereo::models::winograd::{forms, serves_same_conv, weight_grad_4x4_fits, Forms};
+    // Double precision (the plain convolutions: the Winograd forms take floats), to 1e-10; floats at
+    // 128 channels (F(4x4) in the node for the convolutions and the kernels' gradients, where the
+    // machine takes the forms; the row form in the layers' graph), to F(4x4)'s rounding.
+    for (kind, n, c, h, w, tol) in [(Kind::Double, 2, 6, 8, 10, 1e-10), (Kind::Float, 1, 128, 32, 32, 5e-5)] {
+        let mut vs = tch::nn::VarStore::new(Device::Cpu);
+        let block = ResBlock::new(vs.root(), c);
+        if kind == Kind::Double {
+            vs.double();
+        }
+        let x = Tensor::randn([n, c, h, w], (kind, Device::Cpu)).set_requires_grad(true);
+        if kind == Kind::Float && forms() != Forms::Off {
+            assert!(weight_grad_4x4_fits(&x.reflection_pad2d([1, 1, 1, 1])), "the float case misses F(4x4)");
+            assert!(serves_same_conv(&x));
+        }
+        let (want, got) = (block.layers(&x), block.lean(&x));
+        let scale = want.abs().max().double_value(&[]);
+        assert!(max_abs_diff(&got, &want) < tol * scale, "{kind:?}: forward differs by {}", max_abs_diff(&got, &want));
+        let weight = Tensor::randn_like(&want);
+        let mut inputs = vec![x.shallow_clone()];
+        inputs.extend(vs.trainable_variables());
+        let refs: Vec<&Tensor> = inputs.iter().collect();
+        let want_g = grads(&want, &weight, &refs);
+        // Each gradient at its own scale, and at least the input gradient's (the biases' are zero in
+        // truth). In floats an activation within rounding of zero can fall on the other side of the
+        // ReLU in one of the two forms, which moves the gradient of that element by its own size: there
+        // the difference is measured as a whole (its norm against the gradient's), not element by element.
+        let floor = want_g[0].abs().max().double_value(&[]);
+        let norm = |t: &Tensor| t.square().sum(Kind::Double).sqrt().double_value(&[]);
+        for (i, (g, wg)) in grads(&got, &weight, &refs).iter().zip(want_g).enumerate() {
+            if kind == Kind::Double {
+                let s = wg.abs().max().double_value(&[]).max(floor);
+                assert!(max_abs_diff(g, &wg) < tol * s, "gradient {i} differs by {} (scale {s})", max_abs_diff(g, &wg));
+            } else {
+                let (d, s) = (norm(&(g - &wg)), norm(&wg).max(floor));
+                assert!(d < 20.0 * tol * s, "float gradient {i} differs by {d} in norm (of {s})");
+            }
+        }
+        // The block takes the node where it records a graph and F(4x4) serves it (unless
+        // XSTEREO_RESBLOCK=autograd), its layers elsewhere.
+        if std::env::var("XSTEREO_RESBLOCK").is_err() {
+            let lean = kind == Kind::Float && forms() != Forms::Off;
+            assert_eq!(max_abs_diff(&block.forward(&x), if lean { &got } else { &want }), 0.0);
+        }
+    }
+    // A failure inside the node's pass comes back as a panic with the message, not an abort.
+    let vs = tch::nn::VarStore::new(Device::Cpu);
+    let block = ResBlock::new(vs.root(), 4);
+    let wrong = Tensor::randn([1, 3, 8, 8], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+    let e = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| block.lean(&wrong))).unwrap_err();
+    let m = e.downcast_ref::<String>().cloned().unwrap_or_default();
+    assert!(m.contains("autograd node failed"), "{m}");
 }

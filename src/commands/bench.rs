@@ -186,6 +186,7 @@ pub fn bench_train(
         "precision": cfg.train.precision,
         "malloc": format!("{:?}", crate::device::malloc_policy()).to_lowercase(),
         "winograd": format!("{:?}", crate::models::winograd::forms()).to_lowercase(),
+        "resblock": if crate::models::layers::lean_blocks() { "lean" } else { "autograd" },
     }))
 }
 
@@ -397,7 +398,15 @@ pub fn bench_convs(
         let u = tch::no_grad(|| kernels_4x4(&wt));
         unrecorded.push(("winograd_tiles_4x4_kept_kernels", no_graph(&|| tiles_4x4_with(&xp, &u, Some(&b)))));
     }
+    // The whole residual block, as its layers for autograd and as one `LeanBlock` node.
     let vs = tch::nn::VarStore::new(device);
+    let block = crate::models::layers::ResBlock::new(vs.root() / "block", c);
+    let x = Tensor::randn([n, c, h / 4, w / 4], opts).set_requires_grad(true);
+    let ins = [&x, &block.conv1.ws, &block.conv2.ws];
+    put("res_block_autograd", time_forward_backward(device, iters, &ins, &|| block.layers(&x)));
+    if device == Device::Cpu {
+        put("res_block_lean", time_forward_backward(device, iters, &ins, &|| block.lean(&x)));
+    }
     let c64 = ch(64, width);
     let head = NarrowConv::new(vs.root() / "head", c64, 3, 7, 0);
     let x = Tensor::randn([n, c64, h + 6, w + 6], opts).set_requires_grad(true);

@@ -1,6 +1,8 @@
 //! Building blocks shared by the networks: convolutions with the paper's initialisations (run in the
 //! kind of their input, for `train.precision`), instance normalisation without affine parameters (as
-//! CycleGAN), the CycleGAN residual block, leaky ReLU.
+//! CycleGAN), the CycleGAN residual block (as its layers, or as one autograd node with its backward
+//! pass written out, `LeanBlock`, which keeps one activation of its own where autograd keeps four to
+//! six), leaky ReLU.
 
 use super::winograd;
 use tch::nn::{self, Init, Module};
@@ -185,6 +187,112 @@ pub fn relu_keeping_mask(x: &Tensor) -> Tensor {
     x.masked_fill(&x.le(0.0), 0.0)
 }
 
+/// Whether an operation on `x` with the parameter `w` records a graph: `x` needs a gradient, or `w`
+/// does and grad mode is on (tch does not say whether it is; the product of one element with `w`'s
+/// first needs a gradient where it is).
+fn records_graph(x: &Tensor, w: &Tensor) -> bool {
+    x.requires_grad() || (w.requires_grad() && w.flatten(0, -1).narrow(0, 0, 1).neg().requires_grad())
+}
+
+/// Whether the residual blocks take `LeanBlock` where they record a graph: `XSTEREO_RESBLOCK=lean`
+/// (or unset) or `autograd` (the layers' own graph; for comparison), read once.
+pub fn lean_blocks() -> bool {
+    static LEAN: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *LEAN.get_or_init(|| match std::env::var("XSTEREO_RESBLOCK").as_deref() {
+        Err(_) | Ok("lean") => true,
+        Ok("autograd") => false,
+        Ok(other) => {
+            tracing::warn!("XSTEREO_RESBLOCK={other:?} is neither lean nor autograd: using lean");
+            true
+        }
+    })
+}
+
+/// The residual block (`ResBlock`) as one autograd node, inputs x, conv1's weight and bias, conv2's
+/// weight and bias: out = x + IN(conv2(relu(pad(IN(conv1(pad(x))))))). Autograd would keep both padded
+/// convolution inputs (or a Winograd form's transformed inputs, 1.5-2x each), both normalisations'
+/// inputs and a ReLU mask, five to six of the block's activations; the node keeps one, the first
+/// normalisation's output h1, with the two normalisations' inverse deviations (one number per channel)
+/// beside x and the output, which the blocks before and after keep anyway. Its backward pass
+/// recomputes the rest: the second normalisation's output as out - x, the ReLU and the paddings. The
+/// convolutions, forward and for the input's gradient, take `winograd::conv3x3_kept` without a graph
+/// (F(4x4) where the machine's forms allow), the weights' gradients F(4x4) too where it serves
+/// (`weight_grad`), else libtorch's convolution backward (`autograd::conv2d_weight_grad`). The same function and gradients as the layers (tested).
+pub struct LeanBlock;
+
+const PAD: [i64; 4] = [1, 1, 1, 1];
+
+/// Instance normalisation's output and inverse deviation per image and channel ([N, C]).
+fn norm_with_rstd(x: &Tensor) -> (Tensor, Tensor) {
+    let s = x.size();
+    let (y, _, rstd) = x.native_group_norm(None::<&Tensor>, None::<&Tensor>, s[0], s[1], s[2] * s[3], s[1], 1e-5);
+    (y, rstd)
+}
+
+/// The input gradient of instance normalisation from its output `y` and inverse deviation `rstd`:
+/// rstd (g - mean(g) - y mean(g y)), the means over each image's channel.
+fn norm_backward(g: &Tensor, y: &Tensor, rstd: &Tensor) -> Tensor {
+    let mean = |t: &Tensor| t.mean_dim([2i64, 3].as_slice(), true, t.kind());
+    let s = rstd.size();
+    (g - mean(g) - y * mean(&(g * y))) * rstd.view([s[0], s[1], 1, 1])
+}
+
+/// The 3x3 convolution of the padded input without a graph, under the machine's forms.
+fn conv_no_graph(xp: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
+    winograd::conv3x3_kept(xp, w, b, winograd::forms(), None)
+}
+
+/// The gradient of `conv_no_graph(xp, w, ..)` with respect to `xp`, given the output's gradient `g`:
+/// the full correlation of `g` with the kernels turned by 180 degrees and transposed. `g` is padded by
+/// 2 on each side, and on the bottom and right by up to 3 more so that F(4x4) fits (cut off after).
+fn conv_input_grad(g: &Tensor, w: &Tensor) -> Tensor {
+    let s = g.size();
+    let (h, wd) = (s[2] + 2, s[3] + 2);
+    let (eh, ew) = ((4 - h % 4) % 4, (4 - wd % 4) % 4);
+    let gp = g.constant_pad_nd([2, 2 + ew, 2, 2 + eh]);
+    let wt = w.flip([2, 3]).transpose(0, 1);
+    conv_no_graph(&gp, &wt, None).narrow(2, 0, h).narrow(3, 0, wd)
+}
+
+/// The kernels' and bias's gradients of `conv_no_graph(xp, w, ..)` given the output's gradient `g`:
+/// F(4x4) where it serves (`winograd::weight_grad_4x4`), libtorch's convolution backward elsewhere.
+fn weight_grad(g: &Tensor, xp: &Tensor, w: &Tensor) -> (Tensor, Tensor) {
+    if winograd::weight_grad_4x4_fits(xp) {
+        winograd::weight_grad_4x4(g, xp)
+    } else {
+        crate::autograd::conv2d_weight_grad(g, xp, w)
+    }
+}
+
+impl crate::autograd::Node for LeanBlock {
+    const OUTPUTS: usize = 1;
+
+    fn forward(inputs: &[Tensor]) -> (Vec<Tensor>, Vec<Tensor>) {
+        let [x, w1, b1, w2, b2] = inputs else { panic!("LeanBlock takes 5 inputs") };
+        let (h1, rstd1) = norm_with_rstd(&conv_no_graph(&x.reflection_pad2d(PAD), w1, Some(b1)));
+        let z = h1.reflection_pad2d(PAD).relu();
+        let (h2, rstd2) = norm_with_rstd(&conv_no_graph(&z, w2, Some(b2)));
+        (vec![x + h2], vec![h1, rstd1, rstd2])
+    }
+
+    fn backward(kept: &[Tensor], grads: &[Tensor]) -> Vec<Option<Tensor>> {
+        let [x, w1, _b1, w2, _b2, out, h1, rstd1, rstd2] = kept else { panic!("LeanBlock keeps 9 tensors") };
+        let g = &grads[0];
+        let dc2 = norm_backward(g, &(out - x), rstd2);
+        let z = h1.reflection_pad2d(PAD).relu();
+        let (dw2, db2) = weight_grad(&dc2, &z, w2);
+        let dz = conv_input_grad(&dc2, w2).masked_fill(&z.le(0.0), 0.0);
+        drop(z);
+        let dc1 = norm_backward(&h1.reflection_pad2d_backward(&dz, PAD), h1, rstd1);
+        drop(dz);
+        let xp = x.reflection_pad2d(PAD);
+        let (dw1, db1) = weight_grad(&dc1, &xp, w1);
+        drop(xp);
+        let dx = g + x.reflection_pad2d_backward(&conv_input_grad(&dc1, w1), PAD);
+        vec![Some(dx), Some(dw1), Some(db1), Some(dw2), Some(db2)]
+    }
+}
+
 /// Channels at a width multiplier: round(c * width), at least 1.
 pub fn ch(c: i64, width: f64) -> i64 {
     ((c as f64 * width).round() as i64).max(1)
@@ -193,8 +301,8 @@ pub fn ch(c: i64, width: f64) -> i64 {
 /// CycleGAN residual block: ReflectionPad(1), Conv 3x3, IN, ReLU, ReflectionPad(1), Conv 3x3, IN, + x.
 #[derive(Debug)]
 pub struct ResBlock {
-    conv1: Conv,
-    conv2: Conv,
+    pub conv1: Conv,
+    pub conv2: Conv,
     /// Each convolution's F(4x4) kernels, kept for inference (`winograd::KernelCache`).
     kept: [winograd::KernelCache; 2],
 }
@@ -210,12 +318,35 @@ impl ResBlock {
 }
 
 impl Module for ResBlock {
-    /// The convolutions go through `winograd::conv3x3` (Winograd's form where it is the faster one,
-    /// libtorch's otherwise; the same function). The padding comes before the ReLU (the same values:
-    /// both act element by element): on libtorch's path the ReLU and the second convolution then keep one
-    /// tensor for the backward pass instead of two; before a Winograd convolution, which keeps its
-    /// transformed input, the ReLU of a recorded graph keeps only a mask.
+    /// Where a graph is recorded and F(4x4) serves the block's convolutions (the CPU, fp32, 128
+    /// channels or more, sides multiples of 4, the forms not `off`: the paper's widths; and
+    /// `XSTEREO_RESBLOCK` is not `autograd`), one autograd node (`LeanBlock`) that keeps one activation
+    /// of its own for the backward pass where the layers keep four to six. At cpu-small's 32 channels,
+    /// where the plain convolution serves, its written-out backward pass was 12 % slower than
+    /// autograd's (step g) for a peak 7 % lower that the preset does not need. Otherwise the layers
+    /// themselves: the convolutions go through `winograd::conv3x3` (Winograd's form where it is the
+    /// faster one, libtorch's otherwise; the same function). The padding comes before the ReLU (the same values: both act element by element):
+    /// on libtorch's path the ReLU and the second convolution then keep one tensor for the backward
+    /// pass instead of two; before a Winograd convolution, which keeps its transformed input, the ReLU
+    /// of a recorded graph keeps only a mask.
     fn forward(&self, x: &Tensor) -> Tensor {
+        if lean_blocks() && records_graph(x, &self.conv1.ws) && winograd::serves_same_conv(x) {
+            return self.lean(x);
+        }
+        self.layers(x)
+    }
+}
+
+impl ResBlock {
+    /// The block as one `LeanBlock` node (fp32 or fp64 weights and input of one kind).
+    pub fn lean(&self, x: &Tensor) -> Tensor {
+        let (b1, b2) = (self.conv1.bs.as_ref().expect("bias"), self.conv2.bs.as_ref().expect("bias"));
+        let inputs = [x, &self.conv1.ws, b1, &self.conv2.ws, b2];
+        crate::autograd::apply::<LeanBlock>(&inputs).remove(0)
+    }
+
+    /// The block as its layers, for autograd to differentiate.
+    pub fn layers(&self, x: &Tensor) -> Tensor {
         let pad = |t: &Tensor| t.reflection_pad2d([1, 1, 1, 1]);
         let conv = |c: &Conv, xp: &Tensor, kept: &winograd::KernelCache| {
             let (w, b) = c.weights_for(xp);

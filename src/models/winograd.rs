@@ -24,6 +24,10 @@
 //!   convolution on an AVX2 EPYC (Zen 1), 14-18 % on a Zen 3; used where a graph is recorded under
 //!   rule `On` and the output's height is even but not a multiple of 4.
 //!
+//! - `weight_grad_4x4`: F(4x4)'s kernel gradient, for `layers::LeanBlock`, whose backward pass is
+//!   written out (no graph): the residual blocks in training then take F(4x4) for the forward pass,
+//!   the input's gradient and the kernels' gradient, and keep no transformed input at all.
+//!
 //! Elsewhere (few channels, few tiles, odd sizes, CUDA, and on CPUs with AVX-512 everywhere but
 //! F(4x4): `forms`) the plain convolution is as fast or faster, or was not measured slower, and
 //! `conv3x3` takes it.
@@ -41,11 +45,16 @@ const G: [[f32; 3]; 4] = [[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0
 /// output tiles as input channels (measured at 512x384 and 128x128: below either bound the plain
 /// convolution is as fast or faster).
 pub fn suits(xp: &Tensor) -> bool {
+    suits_size(xp, 2)
+}
+
+/// `suits` for an input whose output is `pad` smaller on each axis (2: the padded input; 0: its size).
+fn suits_size(xp: &Tensor, pad: i64) -> bool {
     let s = xp.size();
     if xp.device() != Device::Cpu || xp.kind() != Kind::Float || s.len() != 4 {
         return false;
     }
-    let (n, c, h, w) = (s[0], s[1], s[2] - 2, s[3] - 2);
+    let (n, c, h, w) = (s[0], s[1], s[2] - pad, s[3] - pad);
     h > 0 && w > 0 && h % 2 == 0 && w % 2 == 0 && c >= MIN_CHANNELS && n * (h / 2) * (w / 2) >= 2 * c
 }
 
@@ -406,6 +415,46 @@ pub fn tiles_4x4_with(xp: &Tensor, u: &Tensor, b: Option<&Tensor>) -> Tensor {
         y += b;
     }
     y.view([n, th, tw, 4, 4, co]).permute([0, 5, 1, 3, 2, 4]).reshape([n, co, h, wd])
+}
+
+/// The gradients of the 3x3 convolution of the padded input `xp` (F(4x4)'s shapes: output sides
+/// multiples of 4) with respect to its kernels and bias, given the output's gradient `g` [N, Co, H, W],
+/// by F(4x4, 3x3) (Lavin & Gray, section 4's weight gradient): the tiles' transforms V = B^T d B
+/// ([P, 36, Ci], as `tiles_4x4_with`) and A g A^T of each 4x4 block of `g` ([P, 36, Co]), one product
+/// over the tiles for each of the 36 positions ([36, Co, Ci]), and G^T back to the 3x3 taps: 36
+/// multiplications per 4x4 outputs and channel pair instead of 144. No graph. Float error about 1e-5
+/// of the gradient's scale.
+pub fn weight_grad_4x4(g: &Tensor, xp: &Tensor) -> (Tensor, Tensor) {
+    let s = xp.size();
+    let (n, ci, hp, wp) = (s[0], s[1], s[2], s[3]);
+    let (th, tw) = ((hp - 2) / 4, (wp - 2) / 4);
+    let co = g.size()[1];
+    let p = n * th * tw;
+    let xc = xp.permute([0, 2, 3, 1]).contiguous();
+    let tiles = xc.as_strided([n, th, tw, 6, 6, ci], [hp * wp * ci, 4 * wp * ci, 4 * ci, wp * ci, ci, 1], None);
+    let bt = matrix(&BT4, xp);
+    let v = bt.kron(&bt).matmul(&tiles.reshape([p, 36, ci]));
+    let at = matrix(&AT4, xp);
+    let blocks = g.view([n, co, th, 4, tw, 4]).permute([0, 2, 4, 3, 5, 1]).reshape([p, 16, co]);
+    let m = at.kron(&at).tr().matmul(&blocks);
+    // [36, Co, P] x [36, P, Ci]: strided views, each matrix with unit stride along one side.
+    let du = m.permute([1, 2, 0]).bmm(&v.permute([1, 0, 2]));
+    let gm = matrix(&G4, xp);
+    let dw = gm.kron(&gm).tr().mm(&du.reshape([36, co * ci])).tr().reshape([co, ci, 3, 3]);
+    (dw, g.sum_dim_intlist([0i64, 2, 3].as_slice(), false, g.kind()))
+}
+
+/// Whether `weight_grad_4x4` serves the convolution of `xp` on this machine: where the forms are used
+/// without a graph (`forms` not `Off`), the input `suits` them and F(4x4) fits.
+pub fn weight_grad_4x4_fits(xp: &Tensor) -> bool {
+    forms() != Forms::Off && suits_size(xp, 2) && fits_4x4(xp)
+}
+
+/// `weight_grad_4x4_fits` for the padded input of a 3x3 convolution that keeps the size of `x`
+/// (padding 1), without padding it.
+pub fn serves_same_conv(x: &Tensor) -> bool {
+    let s = x.size();
+    forms() != Forms::Off && suits_size(x, 0) && s.len() == 4 && s[2] % 4 == 0 && s[3] % 4 == 0
 }
 
 /// One convolution's F(4x4) kernels (`kernels_4x4`), kept once the same weights have convolved twice

@@ -1,0 +1,190 @@
+//! Autograd nodes whose forward and backward passes are Rust functions (`Node`), and a convolution's
+//! weight and bias gradients alone (`conv2d_weight_grad`): what tch does not expose, through
+//! `src/autograd.cpp` (libtorch's `torch::autograd::Function`, the C++ form of PyTorch's
+//! `torch.autograd.Function`). A node keeps for its backward pass only what its forward pass chooses
+//! (`Node::forward`'s second list, beside the inputs and outputs, which are always kept), so a layer
+//! can recompute a cheap intermediate instead of having autograd keep it. Both passes run without a
+//! graph. A panic in either is caught and raised as a libtorch error (in backward, from the call that
+//! runs it).
+
+use std::cell::RefCell;
+use std::ffi::{c_char, CStr, CString};
+use tch::Tensor;
+use torch_sys::C_tensor;
+
+type Handle = *mut C_tensor;
+type Pass = extern "C" fn(i64, *mut Handle, i64, *mut Handle, i64, *mut Handle, i64) -> i64;
+
+extern "C" {
+    fn xs_custom_apply(
+        kind: i64,
+        fwd: Pass,
+        bwd: Pass,
+        err: extern "C" fn() -> *const c_char,
+        inputs: *mut Handle,
+        n_in: i64,
+        outputs: *mut Handle,
+        n_out: i64,
+        error: *mut *mut c_char,
+    ) -> i32;
+    fn xs_conv2d_weight_grad(
+        grad_output: Handle,
+        input: Handle,
+        weight: Handle,
+        grad_weight: *mut Handle,
+        grad_bias: *mut Handle,
+        error: *mut *mut c_char,
+    ) -> i32;
+    fn xs_free_error(error: *mut c_char);
+}
+
+/// An autograd node: `forward` maps the inputs to `OUTPUTS` outputs and the intermediates its
+/// backward pass needs; `backward` maps everything kept (the inputs, the outputs, the intermediates,
+/// in that order) and the outputs' gradients to one gradient per input (None: no gradient).
+pub trait Node {
+    const OUTPUTS: usize;
+    fn forward(inputs: &[Tensor]) -> (Vec<Tensor>, Vec<Tensor>);
+    fn backward(kept: &[Tensor], grads: &[Tensor]) -> Vec<Option<Tensor>>;
+}
+
+/// The node `N` applied to `inputs`: its outputs, differentiable through `N::backward`.
+pub fn apply<N: Node>(inputs: &[&Tensor]) -> Vec<Tensor> {
+    let mut ins: Vec<Handle> = inputs.iter().map(|t| t.as_ptr() as Handle).collect();
+    let mut outs: Vec<Handle> = vec![std::ptr::null_mut(); N::OUTPUTS];
+    let mut error: *mut c_char = std::ptr::null_mut();
+    // SAFETY: the handles point to live tensors (borrowed for the call; the C++ side copies them);
+    // the outputs are new tensors whose ownership passes to us.
+    let rc = unsafe {
+        xs_custom_apply(
+            0,
+            forward_pass::<N>,
+            backward_pass::<N>,
+            last_error,
+            ins.as_mut_ptr(),
+            ins.len() as i64,
+            outs.as_mut_ptr(),
+            outs.len() as i64,
+            &mut error,
+        )
+    };
+    if rc != 0 {
+        panic!("autograd node failed: {}", take_error(error));
+    }
+    outs.into_iter().map(|p| unsafe { Tensor::from_ptr(p) }).collect()
+}
+
+/// The gradients of `conv2d(input, weight, bias)` (stride 1, no padding, one group) with respect to
+/// the weight and the bias, given the output's gradient `grad_output`, without the input's gradient
+/// (libtorch's `convolution_backward` with that output masked off).
+pub fn conv2d_weight_grad(grad_output: &Tensor, input: &Tensor, weight: &Tensor) -> (Tensor, Tensor) {
+    let (mut gw, mut gb): (Handle, Handle) = (std::ptr::null_mut(), std::ptr::null_mut());
+    let mut error: *mut c_char = std::ptr::null_mut();
+    // SAFETY: as in `apply`; the two results are new tensors whose ownership passes to us.
+    let rc = unsafe {
+        xs_conv2d_weight_grad(
+            grad_output.as_ptr() as Handle,
+            input.as_ptr() as Handle,
+            weight.as_ptr() as Handle,
+            &mut gw,
+            &mut gb,
+            &mut error,
+        )
+    };
+    if rc != 0 {
+        panic!("convolution weight gradient failed: {}", take_error(error));
+    }
+    unsafe { (Tensor::from_ptr(gw), Tensor::from_ptr(gb)) }
+}
+
+fn take_error(error: *mut c_char) -> String {
+    if error.is_null() {
+        return "unknown error".into();
+    }
+    // SAFETY: a NUL-terminated message the C++ side allocated for us.
+    let m = unsafe { CStr::from_ptr(error) }.to_string_lossy().into_owned();
+    unsafe { xs_free_error(error) };
+    m
+}
+
+thread_local! {
+    /// The message of the last failed pass on this thread (read by the C++ side right after).
+    static LAST_ERROR: RefCell<CString> = RefCell::new(CString::default());
+}
+
+extern "C" fn last_error() -> *const c_char {
+    LAST_ERROR.with(|e| e.borrow().as_ptr())
+}
+
+/// Owned tensors from the C++ side's handles (each a new reference for us).
+unsafe fn owned(p: *mut Handle, n: i64) -> Vec<Tensor> {
+    (0..n as usize).map(|i| Tensor::from_ptr(*p.add(i))).collect()
+}
+
+/// Hands a tensor's reference over to the C++ side.
+fn release(t: Tensor) -> Handle {
+    let t = std::mem::ManuallyDrop::new(t);
+    t.as_ptr() as Handle
+}
+
+/// Runs `f`, turning a panic into a message for `last_error` and -1.
+fn guarded(f: impl FnOnce() -> i64) -> i64 {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
+        Ok(n) => n,
+        Err(e) => {
+            let m = e
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "panic".into());
+            LAST_ERROR.with(|l| *l.borrow_mut() = CString::new(m.replace('\0', " ")).unwrap_or_default());
+            -1
+        }
+    }
+}
+
+extern "C" fn forward_pass<N: Node>(
+    _kind: i64,
+    inputs: *mut Handle,
+    n_in: i64,
+    outputs: *mut Handle,
+    n_out: i64,
+    saved: *mut Handle,
+    max_saved: i64,
+) -> i64 {
+    guarded(|| {
+        // SAFETY: n_in new references from the C++ side; room for n_out and max_saved handles.
+        let ins = unsafe { owned(inputs, n_in) };
+        let (outs, keep) = N::forward(&ins);
+        assert!(outs.len() == n_out as usize, "a node returned {} outputs, not {n_out}", outs.len());
+        assert!(keep.len() <= max_saved as usize, "a node kept {} tensors, over {max_saved}", keep.len());
+        let n_keep = keep.len() as i64;
+        for (i, t) in outs.into_iter().enumerate() {
+            unsafe { *outputs.add(i) = release(t) };
+        }
+        for (i, t) in keep.into_iter().enumerate() {
+            unsafe { *saved.add(i) = release(t) };
+        }
+        n_keep
+    })
+}
+
+extern "C" fn backward_pass<N: Node>(
+    _kind: i64,
+    kept: *mut Handle,
+    n_kept: i64,
+    grads: *mut Handle,
+    n_grads: i64,
+    grad_inputs: *mut Handle,
+    n_in: i64,
+) -> i64 {
+    guarded(|| {
+        // SAFETY: as in `forward_pass`.
+        let (kept, grads) = unsafe { (owned(kept, n_kept), owned(grads, n_grads)) };
+        let gi = N::backward(&kept, &grads);
+        assert!(gi.len() == n_in as usize, "a node returned {} gradients for {n_in} inputs", gi.len());
+        for (i, g) in gi.into_iter().enumerate() {
+            unsafe { *grad_inputs.add(i) = g.map_or(std::ptr::null_mut(), release) };
+        }
+        0
+    })
+}
