@@ -211,13 +211,14 @@ pub fn lean_blocks() -> bool {
 /// The residual block (`ResBlock`) as one autograd node, inputs x, conv1's weight and bias, conv2's
 /// weight and bias: out = x + IN(conv2(relu(pad(IN(conv1(pad(x))))))). Autograd would keep both padded
 /// convolution inputs (or a Winograd form's transformed inputs, 1.5-2x each), both normalisations'
-/// inputs and a ReLU mask, five to six of the block's activations; the node keeps one, the first
+/// inputs and a ReLU mask, four to six of the block's activations; the node keeps one, the first
 /// normalisation's output h1, with the two normalisations' inverse deviations (one number per channel)
 /// beside x and the output, which the blocks before and after keep anyway. Its backward pass
 /// recomputes the rest: the second normalisation's output as out - x, the ReLU and the paddings. The
 /// convolutions, forward and for the input's gradient, take `winograd::conv3x3_kept` without a graph
 /// (F(4x4) where the machine's forms allow), the weights' gradients F(4x4) too where it serves
-/// (`weight_grad`), else libtorch's convolution backward (`autograd::conv2d_weight_grad`). The same function and gradients as the layers (tested).
+/// (`weight_grad`), else libtorch's convolution backward (`autograd::conv2d_weight_grad`). The same
+/// function and gradients as the layers (tested).
 pub struct LeanBlock;
 
 const PAD: [i64; 4] = [1, 1, 1, 1];
