@@ -20,12 +20,12 @@ using torch::autograd::AutogradContext;
 using torch::autograd::variable_list;
 typedef at::Tensor *tensor;
 
-// forward(kind, inputs, n_in, outputs, n_out, saved, max_saved): fills n_out outputs and up to
-// max_saved intermediates to keep, returns how many it kept (or < 0 on failure).
-typedef int64_t (*forward_fn)(int64_t, tensor *, int64_t, tensor *, int64_t, tensor *, int64_t);
-// backward(kind, kept, n_kept, grads, n_grads, grad_inputs, n_in): kept is the inputs, then the
-// outputs, then the intermediates; fills n_in gradients (null for none), returns >= 0 (or < 0).
-typedef int64_t (*backward_fn)(int64_t, tensor *, int64_t, tensor *, int64_t, tensor *, int64_t);
+// forward(inputs, n_in, outputs, n_out, saved, max_saved): fills n_out outputs and up to max_saved
+// intermediates to keep, returns how many it kept (or < 0 on failure).
+typedef int64_t (*forward_fn)(tensor *, int64_t, tensor *, int64_t, tensor *, int64_t);
+// backward(kept, n_kept, grads, n_grads, grad_inputs, n_in): kept is the inputs, then the outputs,
+// then the intermediates; fills n_in gradients (null for none), returns >= 0 (or < 0).
+typedef int64_t (*backward_fn)(tensor *, int64_t, tensor *, int64_t, tensor *, int64_t);
 // The message of the last failure on this thread, from the Rust side.
 typedef const char *(*error_fn)();
 
@@ -48,12 +48,12 @@ at::Tensor take(tensor p) {
 }
 
 struct RustFunction : public torch::autograd::Function<RustFunction> {
-  static variable_list forward(AutogradContext *ctx, int64_t kind, int64_t n_out, int64_t fwd, int64_t bwd,
-                               int64_t err, at::TensorList inputs) {
+  static variable_list forward(AutogradContext *ctx, int64_t n_out, int64_t fwd, int64_t bwd, int64_t err,
+                               at::TensorList inputs) {
     auto in = handles(inputs);
     std::vector<tensor> out(n_out, nullptr), saved(MAX_SAVED, nullptr);
-    int64_t n_saved = reinterpret_cast<forward_fn>(fwd)(kind, in.data(), (int64_t)in.size(), out.data(), n_out,
-                                                         saved.data(), MAX_SAVED);
+    int64_t n_saved =
+        reinterpret_cast<forward_fn>(fwd)(in.data(), (int64_t)in.size(), out.data(), n_out, saved.data(), MAX_SAVED);
     if (n_saved < 0) {
       for (auto p : out) take(p);
       for (auto p : saved) take(p);
@@ -65,7 +65,6 @@ struct RustFunction : public torch::autograd::Function<RustFunction> {
     keep.insert(keep.end(), outputs.begin(), outputs.end());
     for (int64_t i = 0; i < n_saved; i++) keep.push_back(take(saved[i]));
     ctx->save_for_backward(keep);
-    ctx->saved_data["kind"] = kind;
     ctx->saved_data["bwd"] = bwd;
     ctx->saved_data["err"] = err;
     ctx->saved_data["n_in"] = (int64_t)inputs.size();
@@ -78,14 +77,13 @@ struct RustFunction : public torch::autograd::Function<RustFunction> {
     int64_t n_in = ctx->saved_data["n_in"].toInt();
     std::vector<tensor> gi(n_in, nullptr);
     int64_t rc = reinterpret_cast<backward_fn>(ctx->saved_data["bwd"].toInt())(
-        ctx->saved_data["kind"].toInt(), kept.data(), (int64_t)kept.size(), g.data(), (int64_t)g.size(), gi.data(),
-        n_in);
+        kept.data(), (int64_t)kept.size(), g.data(), (int64_t)g.size(), gi.data(), n_in);
     if (rc < 0) {
       for (auto p : gi) take(p);
       throw std::runtime_error(reinterpret_cast<error_fn>(ctx->saved_data["err"].toInt())());
     }
-    // One gradient per argument of forward: none for the five integers, then one per input.
-    variable_list out(5);
+    // One gradient per argument of forward: none for the four integers, then one per input.
+    variable_list out(4);
     for (auto p : gi) out.push_back(take(p));
     return out;
   }
@@ -102,14 +100,14 @@ char *copy_message(const char *m) {
 extern "C" {
 
 // Applies the node to n_in inputs; fills n_out outputs. Returns 0, or -1 with *error set (malloc'd).
-int xs_custom_apply(int64_t kind, forward_fn fwd, backward_fn bwd, error_fn err, tensor *inputs, int64_t n_in,
-                    tensor *outputs, int64_t n_out, char **error) {
+int xs_custom_apply(forward_fn fwd, backward_fn bwd, error_fn err, tensor *inputs, int64_t n_in, tensor *outputs,
+                    int64_t n_out, char **error) {
   try {
     variable_list in;
     for (int64_t i = 0; i < n_in; i++) in.push_back(*inputs[i]);
     // A TensorList, not a vector: libtorch's Function counts the tensors of a TensorList argument as
     // inputs (a vector would pass as one opaque argument, and the node would record no graph).
-    auto out = RustFunction::apply(kind, n_out, reinterpret_cast<int64_t>(fwd), reinterpret_cast<int64_t>(bwd),
+    auto out = RustFunction::apply(n_out, reinterpret_cast<int64_t>(fwd), reinterpret_cast<int64_t>(bwd),
                                    reinterpret_cast<int64_t>(err), at::TensorList(in));
     for (int64_t i = 0; i < n_out; i++) outputs[i] = new at::Tensor(out[i]);
     return 0;

@@ -13,11 +13,10 @@ use tch::Tensor;
 use torch_sys::C_tensor;
 
 type Handle = *mut C_tensor;
-type Pass = extern "C" fn(i64, *mut Handle, i64, *mut Handle, i64, *mut Handle, i64) -> i64;
+type Pass = extern "C" fn(*mut Handle, i64, *mut Handle, i64, *mut Handle, i64) -> i64;
 
 extern "C" {
     fn xs_custom_apply(
-        kind: i64,
         fwd: Pass,
         bwd: Pass,
         err: extern "C" fn() -> *const c_char,
@@ -56,7 +55,6 @@ pub fn apply<N: Node>(inputs: &[&Tensor]) -> Vec<Tensor> {
     // the outputs are new tensors whose ownership passes to us.
     let rc = unsafe {
         xs_custom_apply(
-            0,
             forward_pass::<N>,
             backward_pass::<N>,
             last_error,
@@ -143,7 +141,6 @@ fn guarded(f: impl FnOnce() -> i64) -> i64 {
 }
 
 extern "C" fn forward_pass<N: Node>(
-    _kind: i64,
     inputs: *mut Handle,
     n_in: i64,
     outputs: *mut Handle,
@@ -169,7 +166,6 @@ extern "C" fn forward_pass<N: Node>(
 }
 
 extern "C" fn backward_pass<N: Node>(
-    _kind: i64,
     kept: *mut Handle,
     n_kept: i64,
     grads: *mut Handle,

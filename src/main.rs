@@ -226,7 +226,8 @@ enum BenchWhat {
     Train,
     /// The warper and the SMN loss.
     Losses,
-    /// The residual blocks' convolution and the image head in each of their forms.
+    /// The residual blocks' convolution in each of its forms, the whole block as its layers and as one
+    /// autograd node, and the image head.
     Convs,
     /// Inference with the Winograd forms off and on, alternating pass by pass (`--iters` passes each).
     InferForms,

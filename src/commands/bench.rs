@@ -342,8 +342,9 @@ fn time_forward_backward(device: Device, iters: usize, inputs: &[&Tensor], f: &d
 
 /// The residual blocks' 3x3 convolution (at H/4 x W/4 with the STN's 256-channel width) and the
 /// decoders' 7x7 -> 3 image head (at H x W with its 64-channel width) at `width` and batch `n`, in each
-/// of their forms: libtorch's convolution, Winograd's row forms (F(2, 3) and F(4, 3)) and tile forms (`models::winograd`), and
-/// the head as `layers::NarrowConv` runs it. Median seconds forward and forward + backward.
+/// of their forms: libtorch's convolution, Winograd's row forms (F(2, 3) and F(4, 3)) and tile forms
+/// (`models::winograd`), and the head as `layers::NarrowConv` runs it; the whole residual block as its
+/// layers and as one `layers::LeanBlock` node. Median seconds forward and forward + backward.
 pub fn bench_convs(
     device: Device,
     n: i64,
