@@ -187,13 +187,6 @@ pub fn relu_keeping_mask(x: &Tensor) -> Tensor {
     x.masked_fill(&x.le(0.0), 0.0)
 }
 
-/// Whether an operation on `x` with the parameter `w` records a graph: `x` needs a gradient, or `w`
-/// does and grad mode is on (tch does not say whether it is; the product of one element with `w`'s
-/// first needs a gradient where it is).
-fn records_graph(x: &Tensor, w: &Tensor) -> bool {
-    x.requires_grad() || (w.requires_grad() && w.flatten(0, -1).narrow(0, 0, 1).neg().requires_grad())
-}
-
 /// Whether the residual blocks take `LeanBlock` where they record a graph: `XSTEREO_RESBLOCK=lean`
 /// (or unset) or `autograd` (the layers' own graph; for comparison), read once.
 pub fn lean_blocks() -> bool {
@@ -331,7 +324,7 @@ impl Module for ResBlock {
     /// pass instead of two; before a Winograd convolution, which keeps its transformed input, the ReLU
     /// of a recorded graph keeps only a mask.
     fn forward(&self, x: &Tensor) -> Tensor {
-        if lean_blocks() && records_graph(x, &self.conv1.ws) && winograd::serves_same_conv(x) {
+        if lean_blocks() && winograd::records_graph(x, &self.conv1.ws) && winograd::serves_same_conv(x) {
             return self.lean(x);
         }
         self.layers(x)

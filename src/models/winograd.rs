@@ -174,10 +174,7 @@ pub fn conv3x3_kept(xp: &Tensor, w: &Tensor, b: Option<&Tensor>, forms: Forms, c
     if forms == Forms::Off || !suits(xp) {
         return plain();
     }
-    // Whether a graph is recorded: the input needs a gradient, or the kernels do and grad mode is on
-    // (tch does not say whether it is: the product of one tap, 9 values, needs a gradient where it is;
-    // a view would report the kernels' own flag).
-    let recorded = xp.requires_grad() || w.narrow(0, 0, 1).narrow(1, 0, 1).neg().requires_grad();
+    let recorded = records_graph(xp, w);
     if !recorded && fits_4x4(xp) {
         let u = match cache {
             Some(c) => c.kernels(w),
@@ -193,6 +190,25 @@ pub fn conv3x3_kept(xp: &Tensor, w: &Tensor, b: Option<&Tensor>, forms: Forms, c
         (true, Forms::On) => rows(xp, &kernel_rows(w), b),
         _ => plain(),
     }
+}
+
+/// Whether an operation on `x` with the parameter `w` records a graph: `x` needs a gradient, or `w`
+/// does and grad mode is on (tch does not say whether it is: the negation of one tap, 9 values, needs
+/// a gradient where it is; a view would report the kernels' own flag).
+pub fn records_graph(x: &Tensor, w: &Tensor) -> bool {
+    x.requires_grad() || w.narrow(0, 0, 1).narrow(1, 0, 1).neg().requires_grad()
+}
+
+/// The F(4x4) input transforms V = B^T d B of every 6x6 tile (stride 4) of the padded input `xp`, as
+/// [P, 36, Ci] (P = N (H/4) (W/4) tiles), gathered from the channels-last input.
+fn input_tiles_4x4(xp: &Tensor) -> Tensor {
+    let s = xp.size();
+    let (n, ci, hp, wp) = (s[0], s[1], s[2], s[3]);
+    let (th, tw) = ((hp - 2) / 4, (wp - 2) / 4);
+    let xc = xp.permute([0, 2, 3, 1]).contiguous();
+    let tiles = xc.as_strided([n, th, tw, 6, 6, ci], [hp * wp * ci, 4 * wp * ci, 4 * ci, wp * ci, ci, 1], None);
+    let bt = matrix(&BT4, xp);
+    bt.kron(&bt).matmul(&tiles.reshape([n * th * tw, 36, ci]))
 }
 
 /// G as a [4, 3] tensor on `like`'s device, of its kind.
@@ -247,15 +263,10 @@ pub fn rows(xp: &Tensor, g_rows: &Tensor, b: Option<&Tensor>) -> Tensor {
     Tensor::stack(&output_transform([&m[0], &m[1], &m[2], &m[3]]), 3).reshape([n, co, h, wd])
 }
 
-/// G of F(4, 3) as a [6, 3] tensor on `like`'s device, of its kind.
-fn g4_matrix(like: &Tensor) -> Tensor {
-    matrix(&G4, like)
-}
-
 /// G g of F(4, 3) for every kernel, down its rows: [6, Co, Ci, 3] (transformed row position first).
 pub fn kernel_rows_4(w: &Tensor) -> Tensor {
     let s = w.size();
-    g4_matrix(w).mm(&w.permute([2, 0, 1, 3]).reshape([3, -1])).view([6, s[0], s[1], 3])
+    matrix(&G4, w).mm(&w.permute([2, 0, 1, 3]).reshape([3, -1])).view([6, s[0], s[1], 3])
 }
 
 /// Whether the output's height is a multiple of 4 (`rows_4` fits).
@@ -402,11 +413,7 @@ pub fn tiles_4x4_with(xp: &Tensor, u: &Tensor, b: Option<&Tensor>) -> Tensor {
     let (th, tw) = (h / 4, wd / 4);
     let co = u.size()[0] / 36;
     let p = n * th * tw;
-    // The tiles [P, 36, Ci] (tile rows 4t..4t+5, columns likewise), from the channels-last input.
-    let xc = xp.permute([0, 2, 3, 1]).contiguous();
-    let tiles = xc.as_strided([n, th, tw, 6, 6, ci], [hp * wp * ci, 4 * wp * ci, 4 * ci, wp * ci, ci, 1], None);
-    let bt = matrix(&BT4, xp);
-    let v = bt.kron(&bt).matmul(&tiles.reshape([p, 36, ci]));
+    let v = input_tiles_4x4(xp);
     let m =
         v.view([1, n * th, tw, 36 * ci]).permute([0, 3, 1, 2]).conv2d(u, None::<&Tensor>, [1, 1], [0, 0], [1, 1], 36);
     let at = matrix(&AT4, xp);
@@ -430,10 +437,7 @@ pub fn weight_grad_4x4(g: &Tensor, xp: &Tensor) -> (Tensor, Tensor) {
     let (th, tw) = ((hp - 2) / 4, (wp - 2) / 4);
     let co = g.size()[1];
     let p = n * th * tw;
-    let xc = xp.permute([0, 2, 3, 1]).contiguous();
-    let tiles = xc.as_strided([n, th, tw, 6, 6, ci], [hp * wp * ci, 4 * wp * ci, 4 * ci, wp * ci, ci, 1], None);
-    let bt = matrix(&BT4, xp);
-    let v = bt.kron(&bt).matmul(&tiles.reshape([p, 36, ci]));
+    let v = input_tiles_4x4(xp);
     let at = matrix(&AT4, xp);
     let blocks = g.view([n, co, th, 4, tw, 4]).permute([0, 2, 4, 3, 5, 1]).reshape([p, 16, co]);
     let m = at.kron(&at).tr().matmul(&blocks);
@@ -447,7 +451,7 @@ pub fn weight_grad_4x4(g: &Tensor, xp: &Tensor) -> (Tensor, Tensor) {
 /// Whether `weight_grad_4x4` serves the convolution of `xp` on this machine: where the forms are used
 /// without a graph (`forms` not `Off`), the input `suits` them and F(4x4) fits.
 pub fn weight_grad_4x4_fits(xp: &Tensor) -> bool {
-    forms() != Forms::Off && suits_size(xp, 2) && fits_4x4(xp)
+    forms() != Forms::Off && suits(xp) && fits_4x4(xp)
 }
 
 /// `weight_grad_4x4_fits` for the padded input of a 3x3 convolution that keeps the size of `x`
