@@ -1,8 +1,8 @@
 // Two things tch does not expose, for `src/autograd.rs`: an autograd node whose forward and backward
 // passes are Rust functions (libtorch's torch::autograd::Function, the C++ form of PyTorch's
 // torch.autograd.Function), so that a layer can keep for its backward pass only the tensors it chooses
-// and recompute the rest; and the weight and bias gradients of a convolution alone
-// (at::convolution_backward with the input gradient masked off).
+// and recompute the rest; a convolution's backward pass (at::convolution_backward, the input's gradient
+// optional); and instance normalisation's backward pass from its output (at::native_group_norm_backward).
 //
 // Tensors cross as tch's handles (`at::Tensor*`, each owned by whoever receives it). The Rust functions
 // report failure by returning a negative count; the message is theirs to keep (`xs_last_error`), and
@@ -117,15 +117,41 @@ int xs_custom_apply(forward_fn fwd, backward_fn bwd, error_fn err, tensor *input
   }
 }
 
-// The gradients of a stride-1, unpadded, ungrouped 2-D convolution of `input` with `weight` for the
-// weight and the bias, given the output's gradient. Returns 0, or -1 with *error set (malloc'd).
-int xs_conv2d_weight_grad(tensor grad_output, tensor input, tensor weight, tensor *grad_weight, tensor *grad_bias,
-                          char **error) {
+// The gradients of a 2-D convolution of `input` with `weight` (one group, dilation 1, the same stride,
+// padding and output padding on both axes; `transposed`: a transposed convolution, weight [Ci, Co, k,
+// k]) given the output's gradient: the input's where `need_input` (else null), the weight's and the
+// bias's. Returns 0, or -1 with *error set (malloc'd).
+int xs_conv_backward(tensor grad_output, tensor input, tensor weight, int64_t stride, int64_t padding,
+                     int64_t output_padding, int transposed, int need_input, tensor *grad_input,
+                     tensor *grad_weight, tensor *grad_bias, char **error) {
   try {
-    auto r = at::convolution_backward(*grad_output, *input, *weight, at::OptionalIntArrayRef({weight->size(0)}),
-                                      {1, 1}, {0, 0}, {1, 1}, false, {0, 0}, 1, {false, true, true});
+    int64_t bias = weight->size(transposed ? 1 : 0);
+    auto r = at::convolution_backward(*grad_output, *input, *weight, at::OptionalIntArrayRef({bias}),
+                                      {stride, stride}, {padding, padding}, {1, 1}, transposed != 0,
+                                      {output_padding, output_padding}, 1, {need_input != 0, true, true});
+    *grad_input = need_input ? new at::Tensor(std::get<0>(r)) : nullptr;
     *grad_weight = new at::Tensor(std::get<1>(r));
     *grad_bias = new at::Tensor(std::get<2>(r));
+    return 0;
+  } catch (const std::exception &e) {
+    *error = copy_message(e.what());
+    return -1;
+  }
+}
+
+// Instance normalisation's input gradient from its output `y` [N, C, H, W] and inverse deviation
+// `rstd` [N, C], in one pass: libtorch's fused group-norm backward over the N C channels as one image
+// (one group each), given y as the input with mean 0 and deviation 1, and rstd as the per-channel
+// weight, computes rstd (g - mean(g) - y mean(g y)) over each channel of each image. Returns 0, or -1
+// with *error set (malloc'd).
+int xs_instance_norm_backward(tensor grad_output, tensor y, tensor rstd, tensor *grad_input, char **error) {
+  try {
+    int64_t nc = y->size(0) * y->size(1), hw = y->numel() / nc;
+    auto zeros = at::zeros({1, nc}, rstd->options());
+    auto ones = at::ones({1, nc}, rstd->options());
+    auto r = at::native_group_norm_backward(grad_output->contiguous().view({1, nc, hw}), y->contiguous().view({1, nc, hw}),
+                                            zeros, ones, rstd->reshape({nc}), 1, nc, hw, nc, {true, false, false});
+    *grad_input = new at::Tensor(std::get<0>(r).view(y->sizes()));
     return 0;
   } catch (const std::exception &e) {
     *error = copy_message(e.what());

@@ -1,5 +1,6 @@
-//! Autograd nodes whose forward and backward passes are Rust functions (`Node`), and a convolution's
-//! weight and bias gradients alone (`conv2d_weight_grad`): what tch does not expose, through
+//! Autograd nodes whose forward and backward passes are Rust functions (`Node`), a convolution's
+//! backward pass (`conv_backward`) and instance normalisation's from its output
+//! (`instance_norm_backward`): what tch does not expose, through
 //! `src/autograd.cpp` (libtorch's `torch::autograd::Function`, the C++ form of PyTorch's
 //! `torch.autograd.Function`). A node keeps for its backward pass only what its forward pass chooses
 //! (`Node::forward`'s second list, beside the inputs and outputs, which are always kept), so a layer
@@ -26,12 +27,25 @@ extern "C" {
         n_out: i64,
         error: *mut *mut c_char,
     ) -> i32;
-    fn xs_conv2d_weight_grad(
+    fn xs_conv_backward(
         grad_output: Handle,
         input: Handle,
         weight: Handle,
+        stride: i64,
+        padding: i64,
+        output_padding: i64,
+        transposed: i32,
+        need_input: i32,
+        grad_input: *mut Handle,
         grad_weight: *mut Handle,
         grad_bias: *mut Handle,
+        error: *mut *mut c_char,
+    ) -> i32;
+    fn xs_instance_norm_backward(
+        grad_output: Handle,
+        y: Handle,
+        rstd: Handle,
+        grad_input: *mut Handle,
         error: *mut *mut c_char,
     ) -> i32;
     fn xs_free_error(error: *mut c_char);
@@ -71,27 +85,82 @@ pub fn apply<N: Node>(inputs: &[&Tensor]) -> Vec<Tensor> {
     outs.into_iter().map(|p| unsafe { Tensor::from_ptr(p) }).collect()
 }
 
-/// The gradients of `conv2d(input, weight, bias)` (stride 1, no padding, one group) with respect to
-/// the weight and the bias, given the output's gradient `grad_output`, without the input's gradient
-/// (libtorch's `convolution_backward` with that output masked off).
-pub fn conv2d_weight_grad(grad_output: &Tensor, input: &Tensor, weight: &Tensor) -> (Tensor, Tensor) {
-    let (mut gw, mut gb): (Handle, Handle) = (std::ptr::null_mut(), std::ptr::null_mut());
+/// A 2-D convolution's geometry (one group, dilation 1, the same on both axes): stride, padding,
+/// output padding, and whether it is a transposed convolution (weights [Ci, Co, k, k]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvGeometry {
+    pub stride: i64,
+    pub padding: i64,
+    pub output_padding: i64,
+    pub transposed: bool,
+}
+
+impl ConvGeometry {
+    /// A convolution (not transposed) of stride `stride` and zero padding `padding`.
+    pub const fn conv(stride: i64, padding: i64) -> Self {
+        ConvGeometry { stride, padding, output_padding: 0, transposed: false }
+    }
+}
+
+/// The gradients of the convolution `geometry` of `input` with `weight` (and a bias), given the
+/// output's gradient `grad_output`: the input's where `need_input` (None otherwise), the weight's and
+/// the bias's (libtorch's `convolution_backward`).
+pub fn conv_backward(
+    grad_output: &Tensor,
+    input: &Tensor,
+    weight: &Tensor,
+    geometry: ConvGeometry,
+    need_input: bool,
+) -> (Option<Tensor>, Tensor, Tensor) {
+    let (mut gi, mut gw, mut gb): (Handle, Handle, Handle) =
+        (std::ptr::null_mut(), std::ptr::null_mut(), std::ptr::null_mut());
     let mut error: *mut c_char = std::ptr::null_mut();
-    // SAFETY: as in `apply`; the two results are new tensors whose ownership passes to us.
+    let ConvGeometry { stride, padding, output_padding, transposed } = geometry;
+    // SAFETY: as in `apply`; the results are new tensors whose ownership passes to us.
     let rc = unsafe {
-        xs_conv2d_weight_grad(
+        xs_conv_backward(
             grad_output.as_ptr() as Handle,
             input.as_ptr() as Handle,
             weight.as_ptr() as Handle,
+            stride,
+            padding,
+            output_padding,
+            transposed as i32,
+            need_input as i32,
+            &mut gi,
             &mut gw,
             &mut gb,
             &mut error,
         )
     };
     if rc != 0 {
-        panic!("convolution weight gradient failed: {}", take_error(error));
+        panic!("convolution backward failed: {}", take_error(error));
     }
-    unsafe { (Tensor::from_ptr(gw), Tensor::from_ptr(gb)) }
+    let gi = (!gi.is_null()).then(|| unsafe { Tensor::from_ptr(gi) });
+    unsafe { (gi, Tensor::from_ptr(gw), Tensor::from_ptr(gb)) }
+}
+
+/// Instance normalisation's input gradient from its output `y` ([N, C, H, W]) and inverse deviation
+/// `rstd` ([N, C]), given the output's gradient `g`: rstd (g - mean(g) - y mean(g y)), the means over
+/// each image's channel, in one pass of libtorch's fused group-norm backward kernel (the written-out
+/// formula takes six).
+pub fn instance_norm_backward(g: &Tensor, y: &Tensor, rstd: &Tensor) -> Tensor {
+    let mut gi: Handle = std::ptr::null_mut();
+    let mut error: *mut c_char = std::ptr::null_mut();
+    // SAFETY: as in `apply`; the result is a new tensor whose ownership passes to us.
+    let rc = unsafe {
+        xs_instance_norm_backward(
+            g.as_ptr() as Handle,
+            y.as_ptr() as Handle,
+            rstd.as_ptr() as Handle,
+            &mut gi,
+            &mut error,
+        )
+    };
+    if rc != 0 {
+        panic!("instance norm backward failed: {}", take_error(error));
+    }
+    unsafe { Tensor::from_ptr(gi) }
 }
 
 fn take_error(error: *mut c_char) -> String {

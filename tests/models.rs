@@ -510,3 +510,84 @@ fn the_lean_residual_block_has_the_layers_function_and_gradients() {
     let m = e.downcast_ref::<String>().cloned().unwrap_or_default();
     assert!(m.contains("autograd node failed"), "{m}");
 }
+
+#[test]
+fn the_translators_layer_nodes_have_the_layers_function_and_gradients() {
+    use xstereo::models::layers::{conv_norm_node, gauss_conv, gauss_upconv, instance_norm, Conv, NarrowConv};
+    let lean = std::env::var("XSTEREO_CONVNORM").map_or(true, |v| v != "autograd");
+    // The encoders' c7s1 (on the padded image), d128 / d256 (after the ReLU), the decoders' u128 (on
+    // the residual blocks' output) and u64 (after the ReLU), as nodes against their layers; in
+    // double precision to 1e-10, in floats the same forward bit for bit and the gradients to rounding.
+    let layer = |c: &Conv, x: &Tensor, relu: bool| {
+        use tch::nn::Module;
+        instance_norm(&c.forward(&if relu { x.relu() } else { x.shallow_clone() }))
+    };
+    for kind in [Kind::Double, Kind::Float] {
+        let mut vs = tch::nn::VarStore::new(Device::Cpu);
+        let root = vs.root();
+        let cases: Vec<(Conv, [i64; 4], bool)> = vec![
+            (gauss_conv(&root / "c7s1", 3, 64, 7, 1, 0), [2, 3, 14, 16], false),
+            (gauss_conv(&root / "d", 64, 72, 3, 2, 1), [2, 64, 12, 10], true),
+            (gauss_upconv(&root / "u1", 72, 64), [2, 72, 5, 6], false),
+            (gauss_upconv(&root / "u2", 64, 64), [1, 64, 6, 5], true),
+        ];
+        let head = NarrowConv::new(&root / "head", 64, 3, 7, 0);
+        // cpu-small's widths (under 64 channels) take the layers.
+        let narrow = gauss_conv(&root / "narrow", 16, 32, 3, 2, 1);
+        if kind == Kind::Double {
+            vs.double();
+        }
+        let tol = if kind == Kind::Double { 1e-10 } else { 1e-4 };
+        let check = |name: &str, got: &Tensor, want: &Tensor, inputs: &[&Tensor]| {
+            if kind == Kind::Float {
+                assert_eq!(max_abs_diff(got, want), 0.0, "{name}: float forward differs");
+            } else {
+                assert!(max_abs_diff(got, want) < tol, "{name}: forward differs by {}", max_abs_diff(got, want));
+            }
+            let weight = Tensor::randn_like(want);
+            let (g, wg) = (grads(got, &weight, inputs), grads(want, &weight, inputs));
+            // Each gradient at its own scale and at least the first one's (the biases' before a
+            // normalisation are zero in truth).
+            let floor = wg[0].abs().max().double_value(&[]);
+            for (i, (g, wg)) in g.iter().zip(&wg).enumerate() {
+                let s = wg.abs().max().double_value(&[]).max(floor);
+                assert!(
+                    max_abs_diff(g, wg) < tol * s,
+                    "{name}: gradient {i} differs by {} (scale {s})",
+                    max_abs_diff(g, wg)
+                );
+            }
+        };
+        for (i, (c, shape, relu)) in cases.iter().enumerate() {
+            // With and without the input's gradient (the encoder's input is an image or a translation).
+            for needs in [true, false] {
+                let x = Tensor::randn(*shape, (kind, Device::Cpu)).set_requires_grad(needs);
+                let Some(got) = conv_norm_node(c, &x, *relu) else {
+                    assert!(!lean, "layer {i}: no node taken");
+                    continue;
+                };
+                let mut inputs = vec![&c.ws, c.bs.as_ref().unwrap()];
+                if needs {
+                    inputs.insert(0, &x);
+                }
+                check(&format!("{kind:?} layer {i} (input gradient {needs})"), &got, &layer(c, &x, *relu), &inputs);
+            }
+        }
+        let x = Tensor::randn([1, 16, 8, 8], (kind, Device::Cpu)).set_requires_grad(true);
+        assert!(conv_norm_node(&narrow, &x, true).is_none(), "32 channels took the node");
+        let x = Tensor::randn([2, 64, 9, 8], (kind, Device::Cpu)).set_requires_grad(true);
+        match head.relu_padded_node(&x, 3) {
+            Some(got) => {
+                use tch::nn::Module;
+                let want = head.forward(&x.reflection_pad2d([3, 3, 3, 3]).relu());
+                check(&format!("{kind:?} head"), &got, &want, &[&x, &head.conv.ws, head.conv.bs.as_ref().unwrap()]);
+            }
+            None => assert!(!lean, "the head took no node"),
+        }
+        // Without a graph the layers themselves run (no node).
+        tch::no_grad(|| {
+            let x = Tensor::randn([1, 3, 14, 16], (kind, Device::Cpu));
+            assert!(conv_norm_node(&cases[0].0, &x, false).is_none());
+        });
+    }
+}

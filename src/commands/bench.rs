@@ -187,6 +187,7 @@ pub fn bench_train(
         "malloc": format!("{:?}", crate::device::malloc_policy()).to_lowercase(),
         "winograd": format!("{:?}", crate::models::winograd::forms()).to_lowercase(),
         "resblock": if crate::models::layers::lean_blocks() { "lean" } else { "autograd" },
+        "convnorm": if crate::models::layers::lean_layers() { "lean" } else { "autograd" },
     }))
 }
 

@@ -180,6 +180,64 @@ impl Module for NarrowConv {
     }
 }
 
+impl NarrowConv {
+    /// The decoders' image head on their last normalised features x: this convolution of
+    /// relu(reflection_pad(x, `pad`)), as one `ReluPadHead` node where `relu_padded_node` takes it,
+    /// else the layers.
+    pub fn relu_padded(&self, x: &Tensor, pad: i64) -> Tensor {
+        self.relu_padded_node(x, pad).unwrap_or_else(|| self.forward(&x.reflection_pad2d([pad; 4]).relu()))
+    }
+
+    /// `relu_padded` as one `ReluPadHead` node where it records a graph (`takes_node`), the
+    /// convolution is unpadded and `pad` is 3 (the decoders' heads); None elsewhere.
+    pub fn relu_padded_node(&self, x: &Tensor, pad: i64) -> Option<Tensor> {
+        if pad != 3 || self.conv.padding != 0 || !takes_node(x, &self.conv) {
+            return None;
+        }
+        let inputs = [x, &self.conv.ws, self.conv.bs.as_ref().expect("bias")];
+        Some(crate::autograd::apply::<ReluPadHead<3>>(&inputs).remove(0))
+    }
+}
+
+/// The decoders' image head as one autograd node, inputs x, the kernels and the bias: a `NarrowConv`
+/// (unpadded, the CPU's transposed form) of relu(reflection_pad(x, `PAD`)). Autograd keeps the padded
+/// ReLU output, the convolution's input; the node keeps only x, which the node before keeps as its
+/// output, and recomputes the padding and the ReLU in its backward pass. The same function and
+/// gradients as the layers (tested).
+pub struct ReluPadHead<const PAD: i64>;
+
+impl<const PAD: i64> ReluPadHead<PAD> {
+    /// The padded ReLU input, the flipped kernels and the transposed convolution's geometry.
+    fn parts(x: &Tensor, w: &Tensor) -> (Tensor, Tensor, crate::autograd::ConvGeometry) {
+        let mut xp = x.reflection_pad2d([PAD; 4]);
+        let _ = xp.relu_();
+        let q = w.size()[2] - 1;
+        let geometry = crate::autograd::ConvGeometry { stride: 1, padding: q, output_padding: 0, transposed: true };
+        (xp, w.flip([2, 3]).transpose(0, 1), geometry)
+    }
+}
+
+impl<const PAD: i64> crate::autograd::Node for ReluPadHead<PAD> {
+    const OUTPUTS: usize = 1;
+
+    fn forward(inputs: &[Tensor]) -> (Vec<Tensor>, Vec<Tensor>) {
+        let [x, w, b] = inputs else { panic!("ReluPadHead takes 3 inputs") };
+        let (xp, flipped, q) = Self::parts(x, w);
+        let y = xp.conv_transpose2d(&flipped, Some(b), [1, 1], [q.padding; 2], [0, 0], 1, [1, 1]);
+        (vec![y], vec![])
+    }
+
+    fn backward(kept: &[Tensor], grads: &[Tensor]) -> Vec<Option<Tensor>> {
+        let [x, w, _b, _y] = kept else { panic!("ReluPadHead keeps 4 tensors") };
+        let (xp, flipped, geometry) = Self::parts(x, w);
+        let (dxp, dflipped, db) = crate::autograd::conv_backward(&grads[0], &xp, &flipped, geometry, true);
+        let dxp = xp.threshold_backward(&dxp.expect("input gradient"), 0.0);
+        drop(xp);
+        let dx = x.reflection_pad2d_backward(&dxp, [PAD; 4]);
+        vec![Some(dx), Some(dflipped.transpose(0, 1).flip([2, 3])), Some(db)]
+    }
+}
+
 /// ReLU whose backward pass keeps a one-byte mask of the positive inputs instead of its four-byte
 /// output (the same function and gradient). For a tensor that nothing else keeps, such as the input of
 /// a Winograd convolution, which keeps its transformed input instead.
@@ -210,7 +268,7 @@ pub fn lean_blocks() -> bool {
 /// recomputes the rest: the second normalisation's output as out - x, the ReLU and the paddings. The
 /// convolutions, forward and for the input's gradient, take `winograd::conv3x3_kept` without a graph
 /// (F(4x4) where the machine's forms allow), the weights' gradients F(4x4) too where it serves
-/// (`weight_grad`), else libtorch's convolution backward (`autograd::conv2d_weight_grad`). The same
+/// (`weight_grad`), else libtorch's convolution backward (`autograd::conv_backward`). The same
 /// function and gradients as the layers (tested).
 pub struct LeanBlock;
 
@@ -224,11 +282,9 @@ fn norm_with_rstd(x: &Tensor) -> (Tensor, Tensor) {
 }
 
 /// The input gradient of instance normalisation from its output `y` and inverse deviation `rstd`:
-/// rstd (g - mean(g) - y mean(g y)), the means over each image's channel.
+/// rstd (g - mean(g) - y mean(g y)), the means over each image's channel (libtorch's fused kernel).
 fn norm_backward(g: &Tensor, y: &Tensor, rstd: &Tensor) -> Tensor {
-    let mean = |t: &Tensor| t.mean_dim([2i64, 3].as_slice(), true, t.kind());
-    let s = rstd.size();
-    (g - mean(g) - y * mean(&(g * y))) * rstd.view([s[0], s[1], 1, 1])
+    crate::autograd::instance_norm_backward(g, y, rstd)
 }
 
 /// The 3x3 convolution of the padded input without a graph, under the machine's forms.
@@ -254,7 +310,8 @@ fn weight_grad(g: &Tensor, xp: &Tensor, w: &Tensor) -> (Tensor, Tensor) {
     if winograd::weight_grad_4x4_fits(xp) {
         winograd::weight_grad_4x4(g, xp)
     } else {
-        crate::autograd::conv2d_weight_grad(g, xp, w)
+        let (_, gw, gb) = crate::autograd::conv_backward(g, xp, w, crate::autograd::ConvGeometry::conv(1, 0), false);
+        (gw, gb)
     }
 }
 
@@ -275,7 +332,7 @@ impl crate::autograd::Node for LeanBlock {
         let dc2 = norm_backward(g, &(out - x), rstd2);
         let z = h1.reflection_pad2d(PAD).relu();
         let (dw2, db2) = weight_grad(&dc2, &z, w2);
-        let dz = conv_input_grad(&dc2, w2).masked_fill(&z.le(0.0), 0.0);
+        let dz = z.threshold_backward(&conv_input_grad(&dc2, w2), 0.0);
         drop(z);
         let dc1 = norm_backward(&h1.reflection_pad2d_backward(&dz, PAD), h1, rstd1);
         drop(dz);
@@ -285,6 +342,125 @@ impl crate::autograd::Node for LeanBlock {
         let dx = g + x.reflection_pad2d_backward(&conv_input_grad(&dc1, w1), PAD);
         vec![Some(dx), Some(dw1), Some(db1), Some(dw2), Some(db2)]
     }
+}
+
+/// Whether the translators' convolution + normalisation layers take `ConvNorm` and their image heads
+/// `ReluPadHead` where they record a graph: `XSTEREO_CONVNORM=lean` (or unset) or `autograd` (the
+/// layers' own graph; for comparison), read once.
+pub fn lean_layers() -> bool {
+    static LEAN: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *LEAN.get_or_init(|| match std::env::var("XSTEREO_CONVNORM").as_deref() {
+        Err(_) | Ok("lean") => true,
+        Ok("autograd") => false,
+        Ok(other) => {
+            tracing::warn!("XSTEREO_CONVNORM={other:?} is neither lean nor autograd: using lean");
+            true
+        }
+    })
+}
+
+/// The fewest channels (the larger of a convolution's inputs and outputs) at which the translators'
+/// layers take their nodes: the paper's widths (64 to 256). At cpu-small's 8 to 32 channels the nodes
+/// made the iteration about 5 % slower (128x128 batch 4, four alternating pairs) for the same peak.
+const NODE_CHANNELS: i64 = 64;
+
+/// Whether a layer of the convolution `c` on `x` takes its autograd node: it records a graph, on the
+/// CPU (the nodes' passes are device-agnostic, but only tested there), in fp32 or fp64 with weights of
+/// that kind and a bias, with `NODE_CHANNELS` or more, and `lean_layers()`.
+fn takes_node(x: &Tensor, c: &Conv) -> bool {
+    let s = c.ws.size();
+    lean_layers()
+        && s[0].max(s[1]) >= NODE_CHANNELS
+        && x.device() == tch::Device::Cpu
+        && matches!(x.kind(), tch::Kind::Float | tch::Kind::Double)
+        && c.ws.kind() == x.kind()
+        && c.bs.is_some()
+        && winograd::records_graph(x, &c.ws)
+}
+
+/// A convolution and instance normalisation as one autograd node, inputs x, the kernels and the bias:
+/// IN(conv(relu(x))) where `RELU`, IN(conv(x)) otherwise. `TRANSPOSED`: a transposed convolution with
+/// output padding `STRIDE - 1` (the decoders' exact x2), else a convolution; stride `STRIDE`, zero
+/// padding `PADDING`. Autograd keeps two activations a layer, the convolution's input (the ReLU's
+/// output) and the normalisation's input (the convolution's output); the node keeps its input x, which
+/// the node before keeps anyway as its output, and its own output with the inverse deviations, so a
+/// chain of them keeps one activation a layer. Its backward pass recomputes the ReLU. The same function
+/// and gradients as the layers (tested).
+pub struct ConvNorm<const RELU: bool, const TRANSPOSED: bool, const STRIDE: i64, const PADDING: i64>;
+
+impl<const RELU: bool, const TRANSPOSED: bool, const STRIDE: i64, const PADDING: i64>
+    ConvNorm<RELU, TRANSPOSED, STRIDE, PADDING>
+{
+    const GEOMETRY: crate::autograd::ConvGeometry = crate::autograd::ConvGeometry {
+        stride: STRIDE,
+        padding: PADDING,
+        output_padding: if TRANSPOSED { STRIDE - 1 } else { 0 },
+        transposed: TRANSPOSED,
+    };
+
+    fn conv_input(x: &Tensor) -> Tensor {
+        if RELU {
+            x.relu()
+        } else {
+            x.shallow_clone()
+        }
+    }
+}
+
+impl<const RELU: bool, const TRANSPOSED: bool, const STRIDE: i64, const PADDING: i64> crate::autograd::Node
+    for ConvNorm<RELU, TRANSPOSED, STRIDE, PADDING>
+{
+    const OUTPUTS: usize = 1;
+
+    fn forward(inputs: &[Tensor]) -> (Vec<Tensor>, Vec<Tensor>) {
+        let [x, w, b] = inputs else { panic!("ConvNorm takes 3 inputs") };
+        let xr = Self::conv_input(x);
+        let (s, p) = ([STRIDE; 2], [PADDING; 2]);
+        let c = if TRANSPOSED {
+            xr.conv_transpose2d(w, Some(b), s, p, [STRIDE - 1; 2], 1, [1, 1])
+        } else {
+            xr.conv2d(w, Some(b), s, p, [1, 1], 1)
+        };
+        drop(xr);
+        let (y, rstd) = norm_with_rstd(&c);
+        (vec![y], vec![rstd])
+    }
+
+    fn backward(kept: &[Tensor], grads: &[Tensor]) -> Vec<Option<Tensor>> {
+        let [x, w, _b, y, rstd] = kept else { panic!("ConvNorm keeps 5 tensors") };
+        let dc = norm_backward(&grads[0], y, rstd);
+        let xr = Self::conv_input(x);
+        let (dxr, dw, db) = crate::autograd::conv_backward(&dc, &xr, w, Self::GEOMETRY, x.requires_grad());
+        drop(xr);
+        let dx = dxr.map(|d| if RELU { x.threshold_backward(&d, 0.0) } else { d });
+        vec![dx, Some(dw), Some(db)]
+    }
+}
+
+/// The translators' layers IN(conv(relu(x))) (`relu`) or IN(conv(x)): one `ConvNorm` node where
+/// `conv_norm_node` takes it, else the layers.
+pub fn conv_norm(c: &Conv, x: &Tensor, relu: bool) -> Tensor {
+    conv_norm_node(c, x, relu)
+        .unwrap_or_else(|| instance_norm(&c.forward(&if relu { x.relu() } else { x.shallow_clone() })))
+}
+
+/// `conv_norm` as one `ConvNorm` node where it records a graph (`takes_node`) and the convolution has
+/// one of the translators' geometries (7x7 stride 1 unpadded, 3x3 stride 2 padded 1, the x2
+/// transposed 3x3); None elsewhere.
+pub fn conv_norm_node(c: &Conv, x: &Tensor, relu: bool) -> Option<Tensor> {
+    use crate::autograd::apply;
+    if !takes_node(x, c) {
+        return None;
+    }
+    let inputs = [x, &c.ws, c.bs.as_ref().expect("bias")];
+    let mut out = match (relu, c.transposed, c.stride, c.padding, c.output_padding) {
+        (false, false, 1, 0, 0) => apply::<ConvNorm<false, false, 1, 0>>(&inputs),
+        (true, false, 2, 1, 0) => apply::<ConvNorm<true, false, 2, 1>>(&inputs),
+        (false, true, 2, 1, 1) => apply::<ConvNorm<false, true, 2, 1>>(&inputs),
+        (true, true, 2, 1, 1) => apply::<ConvNorm<true, true, 2, 1>>(&inputs),
+        _ => return None,
+    };
+    Some(out.remove(0))
 }
 
 /// Channels at a width multiplier: round(c * width), at least 1.

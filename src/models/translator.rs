@@ -12,7 +12,9 @@
 //! which the instance-normalised ResNet path (it normalises away each image's absolute levels) learns
 //! slowly; reconstructions (same spectrum) do not use it.
 
-use super::layers::{ch, gauss_conv, gauss_upconv, instance_norm, kaiming_conv, zero_conv, Conv, NarrowConv, ResBlock};
+use super::layers::{
+    ch, conv_norm, gauss_conv, gauss_upconv, instance_norm, kaiming_conv, zero_conv, Conv, NarrowConv, ResBlock,
+};
 use crate::config::{ModelConfig, Translator, Upsample};
 use tch::nn::{self, Module};
 use tch::Tensor;
@@ -40,9 +42,11 @@ impl Encoder {
 
 impl Module for Encoder {
     fn forward(&self, x: &Tensor) -> Tensor {
-        let mut y = instance_norm(&self.c1.forward(&x.reflection_pad2d([3, 3, 3, 3]))).relu();
-        y = instance_norm(&self.d1.forward(&y)).relu();
-        y = instance_norm(&self.d2.forward(&y)).relu();
+        // Each ReLU taken by the layer after it (the same function), so that each layer's node keeps
+        // one activation for the backward pass (`conv_norm`).
+        let mut y = conv_norm(&self.c1, &x.reflection_pad2d([3, 3, 3, 3]), false);
+        y = conv_norm(&self.d1, &y, true);
+        y = conv_norm(&self.d2, &y, true).relu();
         for r in &self.res {
             y = r.forward(&y);
         }
@@ -67,13 +71,15 @@ impl Up {
     }
 }
 
-impl Module for Up {
-    fn forward(&self, x: &Tensor) -> Tensor {
+impl Up {
+    /// IN(up(relu(x))) where `relu`, IN(up(x)) otherwise.
+    fn normed(&self, x: &Tensor, relu: bool) -> Tensor {
         match self {
-            Up::Transpose(c) => c.forward(x),
+            Up::Transpose(c) => conv_norm(c, x, relu),
             Up::Resize(c) => {
                 let s = x.size();
-                c.forward(&x.upsample_nearest2d([s[2] * 2, s[3] * 2], None, None))
+                let x = if relu { x.relu() } else { x.shallow_clone() };
+                instance_norm(&c.forward(&x.upsample_nearest2d([s[2] * 2, s[3] * 2], None, None)))
             }
         }
     }
@@ -108,10 +114,11 @@ impl Decoder {
         for r in &self.res {
             y = r.forward(&y);
         }
-        y = instance_norm(&self.u1.forward(&y)).relu();
-        // Padding before the ReLU (the same values), so that the ReLU and the head keep one tensor.
-        y = instance_norm(&self.u2.forward(&y)).reflection_pad2d([3, 3, 3, 3]).relu();
-        self.out.forward(&y)
+        // Each ReLU taken by the layer after it (the same function), so that each layer's node keeps
+        // one activation for the backward pass (`conv_norm`, `NarrowConv::relu_padded`).
+        y = self.u1.normed(&y, false);
+        y = self.u2.normed(&y, true);
+        self.out.relu_padded(&y, 3)
     }
 }
 
