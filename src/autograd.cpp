@@ -2,7 +2,8 @@
 // passes are Rust functions (libtorch's torch::autograd::Function, the C++ form of PyTorch's
 // torch.autograd.Function), so that a layer can keep for its backward pass only the tensors it chooses
 // and recompute the rest; a convolution's backward pass (at::convolution_backward, the input's gradient
-// optional); and instance normalisation's backward pass from its output (at::native_group_norm_backward).
+// optional); instance normalisation's backward pass from its output (at::native_group_norm_backward);
+// and the leaky ReLU of any slope in place (tch's has the slope 0.01).
 //
 // Tensors cross as tch's handles (`at::Tensor*`, each owned by whoever receives it). The Rust functions
 // report failure by returning a negative count; the message is theirs to keep (`xs_last_error`), and
@@ -152,6 +153,18 @@ int xs_instance_norm_backward(tensor grad_output, tensor y, tensor rstd, tensor 
     auto r = at::native_group_norm_backward(grad_output->contiguous().view({1, nc, hw}), y->contiguous().view({1, nc, hw}),
                                             zeros, ones, rstd->reshape({nc}), 1, nc, hw, nc, {true, false, false});
     *grad_input = new at::Tensor(std::get<0>(r).view(y->sizes()));
+    return 0;
+  } catch (const std::exception &e) {
+    *error = copy_message(e.what());
+    return -1;
+  }
+}
+
+// x.leaky_relu_(slope): libtorch's leaky ReLU in place, recorded by autograd (its node keeps the
+// result). Returns 0, or -1 with *error set (malloc'd).
+int xs_leaky_relu_(tensor x, double slope, char **error) {
+  try {
+    at::leaky_relu_(*x, slope);
     return 0;
   } catch (const std::exception &e) {
     *error = copy_message(e.what());

@@ -1,6 +1,7 @@
 //! Autograd nodes whose forward and backward passes are Rust functions (`Node`), a convolution's
-//! backward pass (`conv_backward`) and instance normalisation's from its output
-//! (`instance_norm_backward`): what tch does not expose, through
+//! backward pass (`conv_backward`), instance normalisation's from its output
+//! (`instance_norm_backward`) and the leaky ReLU of any slope in place (`leaky_relu_`): what tch does
+//! not expose, through
 //! `src/autograd.cpp` (libtorch's `torch::autograd::Function`, the C++ form of PyTorch's
 //! `torch.autograd.Function`). A node keeps for its backward pass only what its forward pass chooses
 //! (`Node::forward`'s second list, beside the inputs and outputs, which are always kept), so a layer
@@ -48,6 +49,7 @@ extern "C" {
         grad_input: *mut Handle,
         error: *mut *mut c_char,
     ) -> i32;
+    fn xs_leaky_relu_(x: Handle, slope: f64, error: *mut *mut c_char) -> i32;
     fn xs_free_error(error: *mut c_char);
 }
 
@@ -161,6 +163,18 @@ pub fn instance_norm_backward(g: &Tensor, y: &Tensor, rstd: &Tensor) -> Tensor {
         panic!("instance norm backward failed: {}", take_error(error));
     }
     unsafe { Tensor::from_ptr(gi) }
+}
+
+/// The leaky ReLU of slope `slope` in place (libtorch's `leaky_relu_`; tch's has the slope 0.01),
+/// recorded by autograd, whose node keeps the result: for a tensor nothing else keeps for a backward
+/// pass or reads afterwards, such as a layer's fresh output.
+pub fn leaky_relu_(x: &mut Tensor, slope: f64) {
+    let mut error: *mut c_char = std::ptr::null_mut();
+    // SAFETY: a live tensor, modified in place by libtorch.
+    let rc = unsafe { xs_leaky_relu_(x.as_mut_ptr() as Handle, slope, &mut error) };
+    if rc != 0 {
+        panic!("leaky ReLU failed: {}", take_error(error));
+    }
 }
 
 fn take_error(error: *mut c_char) -> String {

@@ -263,12 +263,20 @@ fn layer_rewrites_compute_the_same_functions_and_gradients() {
     let vs = tch::nn::VarStore::new(Device::Cpu);
     let x = Tensor::randn([2, 8, 12, 10], (Kind::Double, Device::Cpu)).set_requires_grad(true);
     let xf = x.detach().to_kind(Kind::Float).set_requires_grad(true);
-    // Leaky ReLU as x * factor against max(x, slope x); gradient slope where x <= 0, 1 elsewhere.
-    let y = lrelu(&x, 0.1);
+    // Leaky ReLU in place on a fresh tensor against max(x, slope x); gradient slope where x <= 0, 1
+    // elsewhere. In floats the same values and gradient, bit for bit, as the x * factor it replaced.
+    let y = lrelu(&x * 1.0, 0.1);
     assert!(max_abs_diff(&y, &x.maximum(&(&x * 0.1))) < 1e-12);
     let g = Tensor::run_backward(&[y.sum(Kind::Double)], &[&x], false, false).remove(0);
     let want = x.detach().gt(0.0).to_kind(Kind::Double) * 0.9 + 0.1;
     assert!(max_abs_diff(&g, &want) < 1e-12);
+    for slope in [0.1, 0.2] {
+        let factor = xf.detach().gt(0.0).to_kind(Kind::Float) * (1.0 - slope) + slope;
+        let (y, before) = (lrelu(&xf * 1.0, slope), &xf * &factor);
+        assert_eq!(max_abs_diff(&y, &before), 0.0, "slope {slope}");
+        let weight = Tensor::randn_like(&y);
+        assert_eq!(max_abs_diff(&grads(&y, &weight, &[&xf])[0], &grads(&before, &weight, &[&xf])[0]), 0.0);
+    }
     // ReLU keeping a mask: the same values and gradient as ReLU.
     let (r, want) = (relu_keeping_mask(&x), x.relu());
     assert_eq!(max_abs_diff(&r, &want), 0.0);

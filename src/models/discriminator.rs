@@ -33,10 +33,10 @@ impl PatchGan {
 
 impl Module for PatchGan {
     fn forward(&self, x: &Tensor) -> Tensor {
-        let y = lrelu(&self.c64.forward(&x.to_kind(self.compute)), 0.2);
-        let y = lrelu(&instance_norm(&self.c128.forward(&y)), 0.2);
-        let y = lrelu(&instance_norm(&self.c256.forward(&y)), 0.2);
-        let y = lrelu(&instance_norm(&self.c512.forward(&y)), 0.2);
+        let y = lrelu(self.c64.forward(&x.to_kind(self.compute)), 0.2);
+        let y = lrelu(instance_norm(&self.c128.forward(&y)), 0.2);
+        let y = lrelu(instance_norm(&self.c256.forward(&y)), 0.2);
+        let y = lrelu(instance_norm(&self.c512.forward(&y)), 0.2);
         self.out.forward(&y).to_kind(Kind::Float)
     }
 }

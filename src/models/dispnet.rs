@@ -124,15 +124,15 @@ impl DispNet {
             let (n, c) = (y.size()[0], y.size()[1] / 2);
             let mut views = Tensor::cat(&[y.narrow(1, 0, c), y.narrow(1, c, c)], 0);
             for conv in enc.by_ref().take(self.siamese) {
-                views = lrelu(&conv.forward(&views), SLOPE);
+                views = lrelu(conv.forward(&views), SLOPE);
                 feats.push(views.narrow(0, 0, n));
             }
             let (l, r) = (views.narrow(0, 0, n), views.narrow(0, n, n));
-            let costs = lrelu(&correlation(&l, &r, self.max_disp), SLOPE);
-            y = Tensor::cat(&[lrelu(&redir.forward(&l), SLOPE), costs], 1);
+            let costs = lrelu(correlation(&l, &r, self.max_disp), SLOPE);
+            y = Tensor::cat(&[lrelu(redir.forward(&l), SLOPE), costs], 1);
         }
         for conv in enc {
-            y = lrelu(&conv.forward(&y), SLOPE);
+            y = lrelu(conv.forward(&y), SLOPE);
             feats.push(y.shallow_clone());
         }
         // Skips for levels 5..1: conv5b, conv4b, conv3b, conv2, conv1.
@@ -140,10 +140,10 @@ impl DispNet {
         let mut raw = self.pr6.forward(&y);
         let mut outs = Vec::with_capacity(5);
         for (i, skip) in skips.into_iter().enumerate() {
-            let up = lrelu(&self.upconv[i].forward(&y), SLOPE);
+            let up = lrelu(self.upconv[i].forward(&y), SLOPE);
             let (h, w) = (up.size()[2], up.size()[3]);
             let raw_up = raw.upsample_bilinear2d([h, w], false, None, None);
-            y = lrelu(&self.iconv[i].forward(&Tensor::cat(&[&up, &raw_up, skip], 1)), SLOPE);
+            y = lrelu(self.iconv[i].forward(&Tensor::cat(&[&up, &raw_up, skip], 1)), SLOPE);
             raw = self.pr[i].forward(&y);
             outs.push(raw.shallow_clone());
         }

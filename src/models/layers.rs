@@ -138,14 +138,14 @@ pub fn instance_norm(x: &Tensor) -> Tensor {
     x.group_norm(c, None::<&Tensor>, None::<&Tensor>, 1e-5, true)
 }
 
-/// Leaky ReLU with a chosen slope (tch's `leaky_relu` has the fixed slope 0.01): x times a factor of 1
-/// where x > 0 and `slope` elsewhere, the factor built without a graph. Its backward is one product,
-/// 4-5x cheaper on the CPU than that of `max(x, slope x)`.
-pub fn lrelu(x: &Tensor, slope: f64) -> Tensor {
-    let mut factor = x.gt(0.0).to_kind(x.kind());
-    let _ = factor.g_mul_scalar_(1.0 - slope);
-    let _ = factor.g_add_scalar_(slope);
-    x * factor
+/// Leaky ReLU with a chosen slope, in place on `x`, which the caller gives up (a layer's fresh output
+/// that nothing else keeps): libtorch's `leaky_relu_` (`autograd::leaky_relu_`; tch's has the fixed
+/// slope 0.01), one pass, whose backward pass keeps the output, the tensor the next layer keeps anyway
+/// as its input. (Before: x times a factor of 1 or `slope` built without a graph, five passes and the
+/// factor kept; the same values and gradients.)
+pub fn lrelu(mut x: Tensor, slope: f64) -> Tensor {
+    crate::autograd::leaky_relu_(&mut x, slope);
+    x
 }
 
 /// A stride-1 convolution with few output channels, N(0, 0.02) weights: the decoders' 7x7 -> 3 image
