@@ -2,7 +2,9 @@
 //! kind of their input, for `train.precision`), instance normalisation without affine parameters (as
 //! CycleGAN), the CycleGAN residual block (as its layers, or as one autograd node with its backward
 //! pass written out, `LeanBlock`, which keeps one activation of its own where autograd keeps four to
-//! six), leaky ReLU.
+//! six), the translators' convolution + instance norm layers and image heads (as their layers, or as
+//! one autograd node each, `ConvNorm` and `ReluPadHead`, which keep one activation a layer where
+//! autograd keeps two), leaky ReLU (in place).
 
 use super::winograd;
 use tch::nn::{self, Init, Module};
@@ -222,8 +224,8 @@ impl<const PAD: i64> crate::autograd::Node for ReluPadHead<PAD> {
 
     fn forward(inputs: &[Tensor]) -> (Vec<Tensor>, Vec<Tensor>) {
         let [x, w, b] = inputs else { panic!("ReluPadHead takes 3 inputs") };
-        let (xp, flipped, q) = Self::parts(x, w);
-        let y = xp.conv_transpose2d(&flipped, Some(b), [1, 1], [q.padding; 2], [0, 0], 1, [1, 1]);
+        let (xp, flipped, geometry) = Self::parts(x, w);
+        let y = xp.conv_transpose2d(&flipped, Some(b), [1, 1], [geometry.padding; 2], [0, 0], 1, [1, 1]);
         (vec![y], vec![])
     }
 
@@ -249,14 +251,20 @@ pub fn relu_keeping_mask(x: &Tensor) -> Tensor {
 /// (or unset) or `autograd` (the layers' own graph; for comparison), read once.
 pub fn lean_blocks() -> bool {
     static LEAN: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *LEAN.get_or_init(|| match std::env::var("XSTEREO_RESBLOCK").as_deref() {
+    *LEAN.get_or_init(|| lean_setting("XSTEREO_RESBLOCK"))
+}
+
+/// A `lean` / `autograd` switch from the environment variable `var` (unset: lean; any other value is
+/// named in a warning and taken as lean).
+fn lean_setting(var: &str) -> bool {
+    match std::env::var(var).as_deref() {
         Err(_) | Ok("lean") => true,
         Ok("autograd") => false,
         Ok(other) => {
-            tracing::warn!("XSTEREO_RESBLOCK={other:?} is neither lean nor autograd: using lean");
+            tracing::warn!("{var}={other:?} is neither lean nor autograd: using lean");
             true
         }
-    })
+    }
 }
 
 /// The residual block (`ResBlock`) as one autograd node, inputs x, conv1's weight and bias, conv2's
@@ -349,14 +357,7 @@ impl crate::autograd::Node for LeanBlock {
 /// layers' own graph; for comparison), read once.
 pub fn lean_layers() -> bool {
     static LEAN: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *LEAN.get_or_init(|| match std::env::var("XSTEREO_CONVNORM").as_deref() {
-        Err(_) | Ok("lean") => true,
-        Ok("autograd") => false,
-        Ok(other) => {
-            tracing::warn!("XSTEREO_CONVNORM={other:?} is neither lean nor autograd: using lean");
-            true
-        }
-    })
+    *LEAN.get_or_init(|| lean_setting("XSTEREO_CONVNORM"))
 }
 
 /// The fewest channels (the larger of a convolution's inputs and outputs) at which the translators'
