@@ -1,4 +1,4 @@
-// Two things tch does not expose, for `src/autograd.rs`: an autograd node whose forward and backward
+// What tch does not expose, for `src/autograd.rs`: an autograd node whose forward and backward
 // passes are Rust functions (libtorch's torch::autograd::Function, the C++ form of PyTorch's
 // torch.autograd.Function), so that a layer can keep for its backward pass only the tensors it chooses
 // and recompute the rest; a convolution's backward pass (at::convolution_backward, the input's gradient
