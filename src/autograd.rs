@@ -81,9 +81,7 @@ pub fn apply<N: Node>(inputs: &[&Tensor]) -> Vec<Tensor> {
             &mut error,
         )
     };
-    if rc != 0 {
-        panic!("autograd node failed: {}", take_error(error));
-    }
+    check(rc, error, "autograd node");
     outs.into_iter().map(|p| unsafe { Tensor::from_ptr(p) }).collect()
 }
 
@@ -135,9 +133,7 @@ pub fn conv_backward(
             &mut error,
         )
     };
-    if rc != 0 {
-        panic!("convolution backward failed: {}", take_error(error));
-    }
+    check(rc, error, "convolution backward");
     let gi = (!gi.is_null()).then(|| unsafe { Tensor::from_ptr(gi) });
     unsafe { (gi, Tensor::from_ptr(gw), Tensor::from_ptr(gb)) }
 }
@@ -159,9 +155,7 @@ pub fn instance_norm_backward(g: &Tensor, y: &Tensor, rstd: &Tensor) -> Tensor {
             &mut error,
         )
     };
-    if rc != 0 {
-        panic!("instance norm backward failed: {}", take_error(error));
-    }
+    check(rc, error, "instance norm backward");
     unsafe { Tensor::from_ptr(gi) }
 }
 
@@ -172,8 +166,13 @@ pub fn leaky_relu_(x: &mut Tensor, slope: f64) {
     let mut error: *mut c_char = std::ptr::null_mut();
     // SAFETY: a live tensor, modified in place by libtorch.
     let rc = unsafe { xs_leaky_relu_(x.as_mut_ptr() as Handle, slope, &mut error) };
+    check(rc, error, "leaky ReLU");
+}
+
+/// Panics with "`what` failed: " and the C++ side's message where a call returned non-zero.
+fn check(rc: i32, error: *mut c_char, what: &str) {
     if rc != 0 {
-        panic!("leaky ReLU failed: {}", take_error(error));
+        panic!("{what} failed: {}", take_error(error));
     }
 }
 
