@@ -8,11 +8,15 @@
 # backward) with the GAN translations kept (`cut`), the NIR view's recomputed (`cut-fa`) or both
 # (`cut-fab`), as `train.gan_translations` keep / recompute / recompute_both, and the last with step 4
 # after step 3, its translations made again one view at a time (`cut-fab-r`, as
-# `train.aux_translations = "recompute"`). The iteration, inference and peak ratios are taken
-# against the best of the six for that figure (the strongest baseline), the step ratios against the
-# mode in xstereo's order and the config's `train.gan_translations` and `train.aux_translations` (the
-# orders move passes between steps, so step times of different orders do not compare).
-# Prints the JSON lines, then a Markdown table of ratios (xstereo / PyTorch; below 1 is faster or smaller).
+# `train.aux_translations = "recompute"`). xstereo runs six times too, once just before each
+# reference run, so that both sides sample the same stretch of the host's drifting speed. The
+# iteration, inference and peak ratios are the best of xstereo's six against the best of the
+# reference's six for that figure (the strongest baseline), the step ratios the xstereo run just
+# before the mode in xstereo's order and the config's `train.gan_translations` and
+# `train.aux_translations` against that mode (the orders move passes between steps, so step times of
+# different orders do not compare).
+# Prints the JSON lines, a Markdown table of ratios (xstereo / PyTorch; below 1 is faster or smaller),
+# and each adjacent pair's iteration and inference ratios with their medians.
 # Usage: scripts/bench_compare.sh [--precision fp32|bf16] [--threads N] [CONFIG WxH BATCH [ITERS] [WARMUP]]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -50,10 +54,11 @@ print(m.get("stn_width", 1.0), m.get("smn_width", 1.0), l.get("pool_size", 50), 
       t.get("gan_translations", "recompute"), t.get("aux_translations", "keep"), " ".join(flags))
 PY
 )
-  rs=$(target/release/xstereo bench --config "$cfg" --size "$size" --set "train.batch=$batch" --set "train.precision=$precision" \
-       --iters "$iters" --warmup "$warm" --threads "$threads" --device cpu 2>/dev/null)
-  echo "xstereo $cfg $size batch $batch: $rs"
-  pts=()
+  idx=2
+  [[ $fa == recompute ]] && idx=3
+  [[ $fa == recompute_both ]] && idx=4
+  [[ $fa == recompute_both && $aux == recompute ]] && idx=5
+  k=0
   for mode in keep recompute cut cut-fa cut-fab cut-fab-r; do
     case $mode in
       keep) order="--step4 keep" ;;
@@ -63,31 +68,48 @@ PY
       cut-fab) order="--g-backward cut --step4 first --fake-a recompute --fake-b recompute" ;;
       cut-fab-r) order="--g-backward cut --step4 recompute --fake-a recompute --fake-b recompute" ;;
     esac
+    # xstereo runs just before each of the reference's six: the host's speed drifts by tens of
+    # percent over minutes, so each side gets six runs spread over the same stretch of time.
+    rs=$(target/release/xstereo bench --config "$cfg" --size "$size" --set "train.batch=$batch" --set "train.precision=$precision" \
+         --iters "$iters" --warmup "$warm" --threads "$threads" --device cpu 2>/dev/null)
+    echo "xstereo (before $mode) $cfg $size batch $batch: $rs"
     # shellcheck disable=SC2086  # $flags and $order are empty or whole flags
     pt=$("$py" -W ignore scripts/pytorch_reference.py --width "$sw" --smn-width "$mw" --pool "$pool" --upsample "$up" $flags \
          --size "$size" --batch "$batch" --iters "$iters" --warmup "$warm" --threads "$threads" $order --precision "$precision")
     echo "pytorch ($mode) $cfg $size batch $batch: $pt"
-    pts+=("$pt")
+    lines+=("$(basename "$cfg" .toml) $size b$batch	$k	$idx	$rs	$pt")
+    k=$((k + 1))
   done
-  same=${pts[2]}
-  [[ $fa == recompute ]] && same=${pts[3]}
-  [[ $fa == recompute_both ]] && same=${pts[4]}
-  [[ $fa == recompute_both && $aux == recompute ]] && same=${pts[5]}
-  lines+=("$(basename "$cfg" .toml) $size b$batch	$rs	$same$(printf '\t%s' "${pts[@]}")")
 done
 printf '%s\n' "${lines[@]}" | "$py" -c '
 import json, sys
+runs = {}
+for line in sys.stdin:
+    name, k, same, r, p = line.rstrip("\n").split("\t")
+    runs.setdefault(name, []).append((int(k), int(same), json.loads(r), json.loads(p)))
+cell = lambda x, y, unit: f"{x / y:.2f} ({x:.4g} / {y:.4g} {unit})"
 print("| size | iteration | inference | peak RSS | step d | step g | step smn | step aux |")
 print("|---|---|---|---|---|---|---|---|")
-for line in sys.stdin:
-    name, r, same, *modes = line.rstrip("\n").split("\t")
-    r, same, p = json.loads(r), json.loads(same), [json.loads(q) for q in modes]
-    best = lambda f: min(f(q) for q in p)
-    cell = lambda x, y, unit: f"{x / y:.2f} ({x:.4g} / {y:.4g} {unit})"
-    row = [cell(r["iteration_s"], best(lambda q: q["iteration_s"]), "s"), cell(r["infer_s"], best(lambda q: q["infer_s"]), "s"),
-           cell(r["peak_rss_mb"], best(lambda q: q["peak_rss_mb"]), "MB")]
-    # Steps against the reference in the order xstereo uses (the other orders move passes between
-    # steps, so their step times do not compare).
-    row += [cell(r["steps_s"][s], same["steps_s"][s], "s") for s in ("d", "g", "smn", "aux")]
+for name, rows in runs.items():
+    xs, pt = [r for _, _, r, _ in rows], [p for _, _, _, p in rows]
+    same = rows[0][1]
+    # The iteration, inference and peak: the best of the six xstereo runs against the best of the
+    # six reference runs (one per mode). Each step: the xstereo run just before the reference mode
+    # in the xstereo order against that mode (orders move passes between steps).
+    best = lambda qs, f: min(q[f] for q in qs)
+    row = [cell(best(xs, f), best(pt, f), u)
+           for f, u in (("iteration_s", "s"), ("infer_s", "s"), ("peak_rss_mb", "MB"))]
+    row += [cell(xs[same]["steps_s"][s], pt[same]["steps_s"][s], "s") for s in ("d", "g", "smn", "aux")]
     print(f"| {name} | " + " | ".join(row) + " |")
+print()
+print("Adjacent pairs (each xstereo run / the reference run just after it), iteration and inference, and their medians:")
+modes = ("keep", "recompute", "cut", "cut-fa", "cut-fab", "cut-fab-r")
+ratio = lambda r, p, f: r[f] / p[f]
+IT, INF = "iteration_s", "infer_s"
+mid = lambda v: 0.5 * (v[(len(v) - 1) // 2] + v[len(v) // 2])
+for name, rows in runs.items():
+    its = sorted(ratio(r, p, IT) for _, _, r, p in rows)
+    infs = sorted(ratio(r, p, INF) for _, _, r, p in rows)
+    pairs = [f"{modes[k]} {ratio(r, p, IT):.2f} / {ratio(r, p, INF):.2f}" for k, _, r, p in rows]
+    print(f"- {name}: " + ", ".join(pairs) + f"; medians {mid(its):.2f} / {mid(infs):.2f}")
 '

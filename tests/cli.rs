@@ -181,7 +181,7 @@ fn bench_prints_one_json_line_with_its_figures() {
         v
     };
     let v = run("train");
-    for key in ["iteration_s", "infer_s", "data_wait_s", "peak_rss_mb"] {
+    for key in ["iteration_s", "infer_s", "data_s", "peak_rss_mb"] {
         assert!(v[key].as_f64().is_some_and(|x| x >= 0.0 && x.is_finite()), "train: {key} in {v}");
     }
     for step in ["d", "g", "smn", "aux"] {

@@ -1,24 +1,22 @@
 //! `xstereo bench`: what a training iteration and an inference cost on this machine. The median
 //! seconds of each of the four steps and of a whole iteration of all four (`train.stn_every` is set to
 //! 1 here; after warm-up iterations), the latency of one inference pair (translator + SMN +
-//! upsampling, as `infer` runs it), the time the trainer waited for data, the peak resident memory
+//! upsampling, as `infer` runs it), the seconds one batch took to make (before the iteration's
+//! clock, with no loader thread beside the timed steps), the peak resident memory
 //! (of the whole run, of each step and of inference, so that the step that sets the peak is known)
 //! and, on CUDA, the peak GPU memory of this process (sampled with `nvidia-smi` every 20 ms; tch
 //! exposes no allocator statistics), as one JSON line.
 //! `--what losses` times the warper and the SMN loss alone, forward and backward.
 
 use crate::config::{Config, TrainConfig};
-use crate::data::{
-    loader::{Loader, LoaderOptions},
-    procedural::ProceduralSource,
-    Prepare,
-};
+use crate::data::{loader::load_batch, procedural::ProceduralSource, Prepare};
 use crate::device::device_name;
 use crate::losses::{smn_loss, SmnWeights};
 use crate::models::Disparities;
 use crate::train::{finest_pixels, predict, Trainer};
 use crate::warp::warp;
 use anyhow::Result;
+use std::sync::atomic::AtomicUsize;
 use std::sync::Arc;
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
@@ -108,8 +106,8 @@ pub fn bench_train(
         cfg.data.width as usize,
         cfg.data.height as usize,
     ));
-    let opts = LoaderOptions { skip_bad: false, ..LoaderOptions::from_config(cfg, seed, 0) };
-    let mut loader = Loader::new(src, Prepare::from_config(cfg), opts);
+    let prep = Prepare::from_config(cfg);
+    let skipped = AtomicUsize::new(0);
     let gpu = GpuMemoryWatch::start(device);
     crate::device::tune_for(device);
     // Every timed iteration runs all four steps (the paper's iteration, and the reference's), whatever
@@ -120,17 +118,22 @@ pub fn bench_train(
     // The networks, optimisers and pools built, nothing run: the static memory.
     let base_rss = crate::device::rss_mb();
     let (mut it_s, mut steps): (Vec<f64>, [Vec<f64>; 4]) = (vec![], Default::default());
-    let mut wait_s = vec![];
+    let mut data_s = vec![];
     // The peak resident memory of each step over all iterations (warm-up included: the peak is what
     // the machine must have); the trainer restarts the peak at each step boundary.
     let mut step_peak = [0.0f64; 4];
     for i in 0..warm + iters {
-        let waited0 = loader.waited;
-        let t0 = Instant::now();
-        let hb = loader.next_batch()?;
+        // Each batch is made here, before the iteration's clock starts and with no loader thread
+        // running beside the steps (as the reference draws its batch before its clock): the figure
+        // is the four steps' cost on the machine's cores, not theirs shared with the data's.
+        let t_data = Instant::now();
+        let hb = load_batch(src.as_ref(), &prep, cfg.train.batch, seed, i as u64, false, &skipped)?;
         let (a, b) = hb.to_tensors(device);
         trainer.truth = hb.disp_tensor(device);
         trainer.left_nir = hb.left_nir_tensor(device);
+        sync(device);
+        let batch_s = t_data.elapsed().as_secs_f64();
+        let t0 = Instant::now();
         let rep = trainer.train_step(&a, &b, false)?;
         sync(device);
         trainer.flush()?;
@@ -139,13 +142,12 @@ pub fn bench_train(
         }
         if i >= warm {
             it_s.push(t0.elapsed().as_secs_f64());
-            wait_s.push((loader.waited - waited0).as_secs_f64());
+            data_s.push(batch_s);
             for (k, s) in steps.iter_mut().enumerate() {
                 s.push(rep.step_s[k]);
             }
         }
     }
-    drop(loader);
     let (a, b) = inference_pair(cfg, device);
     let mut inf = vec![];
     crate::device::reset_peak_rss();
@@ -170,7 +172,7 @@ pub fn bench_train(
         "iteration_s": median(&mut it_s),
         "steps_s": steps_obj,
         "infer_s": median(&mut inf),
-        "data_wait_s": median(&mut wait_s),
+        "data_s": median(&mut data_s),
         "peak_rss_mb": peak,
         "steps_peak_rss_mb": peaks_obj,
         "infer_peak_rss_mb": infer_peak,
