@@ -260,7 +260,6 @@ fn save_build_again_load_gives_the_same_outputs() {
 #[test]
 fn layer_rewrites_compute_the_same_functions_and_gradients() {
     use xstereo::models::layers::{instance_norm, lrelu, relu_keeping_mask, NarrowConv};
-    let vs = tch::nn::VarStore::new(Device::Cpu);
     let x = Tensor::randn([2, 8, 12, 10], (Kind::Double, Device::Cpu)).set_requires_grad(true);
     let xf = x.detach().to_kind(Kind::Float).set_requires_grad(true);
     // Leaky ReLU in place on a fresh tensor against max(x, slope x); gradient slope where x <= 0, 1
@@ -291,24 +290,52 @@ fn layer_rewrites_compute_the_same_functions_and_gradients() {
     let var = n.var_dim(&[2i64, 3][..], false, false);
     assert!(mean.abs().max().double_value(&[]) < 1e-9);
     assert!((var - 1.0).abs().max().double_value(&[]) < 1e-3);
-    // The head (a transposed convolution on the CPU) equals the plain convolution, forward and backward,
-    // at the shapes of DispNet-like, decoder and discriminator heads. (Weights at DispNet's
-    // prediction-layer scale, Kaiming with bias 1, so the outputs are O(1).)
-    for (i, (cin, cout, k, pad)) in [(8, 2, 3, 1), (8, 3, 7, 0), (8, 1, 4, 1)].into_iter().enumerate() {
-        let mut head = NarrowConv::new(vs.root() / format!("head{i}"), cin, cout, k, pad);
-        tch::no_grad(|| {
-            let stdev = (2.0 / (cin * k * k) as f64).sqrt();
-            head.conv.ws.copy_(&(Tensor::randn_like(&head.conv.ws) * stdev));
-            let _ = head.conv.bs.as_mut().unwrap().fill_(1.0);
-        });
-        let conv = &head.conv;
-        let (a, b) = (head.forward(&xf), conv.forward(&xf));
-        assert_eq!(a.size(), b.size(), "head {cin}->{cout} {k}x{k} padding {pad}");
-        assert!(max_abs_diff(&a, &b) < 1e-5, "forward differs by {}", max_abs_diff(&a, &b));
-        let ga = Tensor::run_backward(&[(&a * &a).sum(Kind::Float)], &[&xf, &conv.ws], false, false);
-        let gb = Tensor::run_backward(&[(&b * &b).sum(Kind::Float)], &[&xf, &conv.ws], false, false);
-        for (p, q) in ga.iter().zip(gb.iter()) {
-            assert!(max_abs_diff(p, q) < 1e-4, "gradient differs by {}", max_abs_diff(p, q));
+    // The head (on the CPU with a graph the `NarrowHead` node: the convolution forward, the transposed
+    // form's kernels backward; without one the convolution) equals the plain convolution, forward and
+    // backward (the input's gradient where it has one, the kernels' and the bias's), at the shapes of
+    // DispNet-like, decoder and discriminator heads, in double precision to 1e-10 and in floats.
+    // (Weights at DispNet's prediction-layer scale, Kaiming with bias 1, so the outputs are O(1).)
+    let lean = std::env::var("XSTEREO_CONVNORM").map_or(true, |v| v != "autograd");
+    for kind in [Kind::Double, Kind::Float] {
+        let tol = if kind == Kind::Double { 1e-10 } else { 1e-4 };
+        for (i, (cin, cout, k, pad)) in [(8, 2, 3, 1), (8, 3, 7, 0), (8, 1, 4, 1)].into_iter().enumerate() {
+            let mut vs = tch::nn::VarStore::new(Device::Cpu);
+            let mut head = NarrowConv::new(vs.root() / format!("head{i}"), cin, cout, k, pad);
+            if kind == Kind::Double {
+                vs.double();
+            }
+            tch::no_grad(|| {
+                let stdev = (2.0 / (cin * k * k) as f64).sqrt();
+                head.conv.ws.copy_(&(Tensor::randn_like(&head.conv.ws) * stdev));
+                let _ = head.conv.bs.as_mut().unwrap().fill_(1.0);
+            });
+            let conv = &head.conv;
+            let name = format!("{kind:?} head {cin}->{cout} {k}x{k} padding {pad}");
+            for needs in [true, false] {
+                let x = x.detach().to_kind(kind).set_requires_grad(needs);
+                let (a, b) = (head.forward(&x), conv.forward(&x));
+                assert_eq!(a.size(), b.size(), "{name}");
+                // The node's forward pass is the convolution itself.
+                let forward_tol = if lean { 0.0 } else { 1e-5 };
+                assert!(max_abs_diff(&a, &b) <= forward_tol, "{name}: forward differs by {}", max_abs_diff(&a, &b));
+                let mut inputs = vec![&conv.ws, conv.bs.as_ref().unwrap()];
+                if needs {
+                    inputs.insert(0, &x);
+                }
+                let weight = Tensor::randn_like(&b);
+                let (ga, gb) = (grads(&a, &weight, &inputs), grads(&b, &weight, &inputs));
+                for (j, (p, q)) in ga.iter().zip(gb.iter()).enumerate() {
+                    let scale = q.abs().max().double_value(&[]);
+                    assert!(
+                        max_abs_diff(p, q) < tol * scale,
+                        "{name}: gradient {j} (input gradient {needs}) differs by {} (scale {scale})",
+                        max_abs_diff(p, q)
+                    );
+                }
+            }
+            // Without a graph, the convolution bit for bit.
+            let xf = x.detach().to_kind(kind);
+            tch::no_grad(|| assert_eq!(max_abs_diff(&head.forward(&xf), &conv.forward(&xf)), 0.0, "{name}: no graph"));
         }
     }
 }

@@ -417,6 +417,9 @@ pub fn bench_convs(
     let ins = [&x, &head.conv.ws];
     put("head_libtorch", time_forward_backward(device, iters, &ins, &|| head.conv.forward(&x)));
     put("head_narrow_conv", time_forward_backward(device, iters, &ins, &|| head.forward(&x)));
+    put("head_transposed", time_forward_backward(device, iters, &ins, &|| head.transposed(&x)));
+    out.insert("head_libtorch_no_graph_s".into(), serde_json::json!(no_graph(&|| head.conv.forward(&x))));
+    out.insert("head_transposed_no_graph_s".into(), serde_json::json!(no_graph(&|| head.transposed(&x))));
     for (name, t) in unrecorded {
         out.insert(format!("res_conv_{name}_no_graph_s"), serde_json::json!(t));
     }

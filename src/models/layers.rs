@@ -4,7 +4,9 @@
 //! pass written out, `LeanBlock`, which keeps one activation of its own where autograd keeps four to
 //! six), the translators' convolution + instance norm layers and image heads (as their layers, or as
 //! one autograd node each, `ConvNorm` and `ReluPadHead`, which keep one activation a layer where
-//! autograd keeps two), leaky ReLU (in place).
+//! autograd keeps two), the narrow heads (`NarrowConv`: the convolution forward and, as one
+//! `NarrowHead` node where a graph is recorded, the transposed form's kernels backward), leaky ReLU
+//! (in place).
 
 use super::winograd;
 use tch::nn::{self, Init, Module};
@@ -151,12 +153,16 @@ pub fn lrelu(mut x: Tensor, slope: f64) -> Tensor {
 }
 
 /// A stride-1 convolution with few output channels, N(0, 0.02) weights: the decoders' 7x7 -> 3 image
-/// heads and the discriminators' 1-channel score maps. On the CPU it runs as the transposed
-/// convolution with the flipped kernel (conv2d(x, w, padding p) = conv_transpose2d(x, flip(w)^T,
-/// padding k - 1 - p)): oneDNN's direct kernels pad the output channels to a block of 8, and its
-/// transposed ones do not, so forward + backward of the 7x7 -> 3 head at 512x384 take 0.27 s instead
-/// of 0.48 s (plain; `bench --what convs`) or 0.39 s (channels-last, which we used before). The same
-/// function as `conv.forward` (tested).
+/// heads and the discriminators' 1-channel score maps. oneDNN's kernels for the convolution's backward
+/// pass pad the output channels to a block, and those of the transposed convolution with the flipped
+/// kernel (conv2d(x, w, padding p) = conv_transpose2d(x, flip(w)^T, padding k - 1 - p)) do not, so on
+/// the CPU, where a graph is recorded, it is one `NarrowHead` node: the convolution forward, the
+/// transposed form's kernels backward. Forward + backward of the 7x7 -> 3 head at 512x384 took 0.27 s
+/// in the transposed form against 0.48 s plain (2026-12 hosts; `bench --what convs`); on the
+/// 2026-12-24 Zen 5 the plain forward pass is 2-2.5x faster than the transposed one at cpu-small's 8
+/// channels (128x128) and level at 64, so the node's forward pass and every pass without a graph take
+/// it. Under `XSTEREO_CONVNORM=autograd` the transposed form throughout (the layer before 2026-12-24).
+/// The same function as `conv.forward` (tested).
 #[derive(Debug)]
 pub struct NarrowConv {
     pub conv: Conv,
@@ -168,17 +174,63 @@ impl NarrowConv {
         assert!(padding < k, "NarrowConv: padding below the kernel size");
         NarrowConv { conv: gauss_conv(p, cin, cout, k, 1, padding) }
     }
-}
 
-impl Module for NarrowConv {
-    fn forward(&self, x: &Tensor) -> Tensor {
-        if x.device() != tch::Device::Cpu {
-            return self.conv.forward(x);
-        }
+    /// The transposed form: conv_transpose2d(x, flip(w)^T, padding k - 1 - p).
+    pub fn transposed(&self, x: &Tensor) -> Tensor {
         let (ws, bs) = self.conv.weights_for(x);
         let q = ws.size()[2] - 1 - self.conv.padding;
         let flipped = ws.flip([2, 3]).transpose(0, 1);
         x.conv_transpose2d(&flipped, bs.as_ref(), [1, 1], [q, q], [0, 0], 1, [1, 1])
+    }
+}
+
+impl Module for NarrowConv {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let c = &self.conv;
+        if x.device() != tch::Device::Cpu || !winograd::records_graph(x, &c.ws) {
+            return c.forward(x);
+        }
+        if !lean_layers() || !matches!(x.kind(), tch::Kind::Float | tch::Kind::Double) || c.ws.kind() != x.kind() {
+            return self.transposed(x);
+        }
+        let Some(b) = c.bs.as_ref() else { return self.transposed(x) };
+        let inputs = [x, &c.ws, b];
+        match c.padding {
+            0 => crate::autograd::apply::<NarrowHead<0>>(&inputs).remove(0),
+            1 => crate::autograd::apply::<NarrowHead<1>>(&inputs).remove(0),
+            _ => self.transposed(x),
+        }
+    }
+}
+
+/// A `NarrowConv` where it records a graph, as one autograd node, inputs x, the kernels and the bias:
+/// the convolution (zero padding `P`) forward; backward, libtorch's convolution backward pass of the
+/// transposed form (`autograd::conv_backward`, the flipped kernels, padding k - 1 - P), whose gradients
+/// are those of the convolution. It keeps what autograd would (x and the weights).
+pub struct NarrowHead<const P: i64>;
+
+impl<const P: i64> NarrowHead<P> {
+    /// The flipped kernels and the transposed form's geometry.
+    fn transposed_form(w: &Tensor) -> (Tensor, crate::autograd::ConvGeometry) {
+        let q = w.size()[2] - 1 - P;
+        let geometry = crate::autograd::ConvGeometry { stride: 1, padding: q, output_padding: 0, transposed: true };
+        (w.flip([2, 3]).transpose(0, 1), geometry)
+    }
+}
+
+impl<const P: i64> crate::autograd::Node for NarrowHead<P> {
+    const OUTPUTS: usize = 1;
+
+    fn forward(inputs: &[Tensor]) -> (Vec<Tensor>, Vec<Tensor>) {
+        let [x, w, b] = inputs else { panic!("NarrowHead takes 3 inputs") };
+        (vec![x.conv2d(w, Some(b), [1, 1], [P, P], [1, 1], 1)], vec![])
+    }
+
+    fn backward(kept: &[Tensor], grads: &[Tensor]) -> Vec<Option<Tensor>> {
+        let [x, w, _b, _y] = kept else { panic!("NarrowHead keeps 4 tensors") };
+        let (flipped, geometry) = Self::transposed_form(w);
+        let (dx, dflipped, db) = crate::autograd::conv_backward(&grads[0], x, &flipped, geometry, x.requires_grad());
+        vec![dx, Some(dflipped.transpose(0, 1).flip([2, 3])), Some(db)]
     }
 }
 
@@ -202,7 +254,8 @@ impl NarrowConv {
 }
 
 /// The decoders' image head as one autograd node, inputs x, the kernels and the bias: a `NarrowConv`
-/// (unpadded, the CPU's transposed form) of relu(reflection_pad(x, `PAD`)). Autograd keeps the padded
+/// (unpadded; forward the convolution, backward the transposed form's kernels, as `NarrowHead`) of
+/// relu(reflection_pad(x, `PAD`)). Autograd keeps the padded
 /// ReLU output, the convolution's input; the node keeps only x, which the node before keeps as its
 /// output, and recomputes the padding and the ReLU in its backward pass. The same function and
 /// gradients as the layers (tested).
@@ -224,9 +277,9 @@ impl<const PAD: i64> crate::autograd::Node for ReluPadHead<PAD> {
 
     fn forward(inputs: &[Tensor]) -> (Vec<Tensor>, Vec<Tensor>) {
         let [x, w, b] = inputs else { panic!("ReluPadHead takes 3 inputs") };
-        let (xp, flipped, geometry) = Self::parts(x, w);
-        let y = xp.conv_transpose2d(&flipped, Some(b), [1, 1], [geometry.padding; 2], [0, 0], 1, [1, 1]);
-        (vec![y], vec![])
+        let mut xp = x.reflection_pad2d([PAD; 4]);
+        let _ = xp.relu_();
+        (vec![xp.conv2d(w, Some(b), [1, 1], [0, 0], [1, 1], 1)], vec![])
     }
 
     fn backward(kept: &[Tensor], grads: &[Tensor]) -> Vec<Option<Tensor>> {
