@@ -210,11 +210,15 @@ impl Module for NarrowConv {
 pub struct NarrowHead<const P: i64>;
 
 impl<const P: i64> NarrowHead<P> {
-    /// The flipped kernels and the transposed form's geometry.
-    fn transposed_form(w: &Tensor) -> (Tensor, crate::autograd::ConvGeometry) {
+    /// The convolution's gradients given the output's, `g`: the input's where `need_input`, the
+    /// kernels' and the bias's, through libtorch's backward pass of the transposed form (the flipped
+    /// kernels, padding k - 1 - P).
+    fn gradients(g: &Tensor, x: &Tensor, w: &Tensor, need_input: bool) -> (Option<Tensor>, Tensor, Tensor) {
         let q = w.size()[2] - 1 - P;
         let geometry = crate::autograd::ConvGeometry { stride: 1, padding: q, output_padding: 0, transposed: true };
-        (w.flip([2, 3]).transpose(0, 1), geometry)
+        let flipped = w.flip([2, 3]).transpose(0, 1);
+        let (dx, dflipped, db) = crate::autograd::conv_backward(g, x, &flipped, geometry, need_input);
+        (dx, dflipped.transpose(0, 1).flip([2, 3]), db)
     }
 }
 
@@ -228,9 +232,8 @@ impl<const P: i64> crate::autograd::Node for NarrowHead<P> {
 
     fn backward(kept: &[Tensor], grads: &[Tensor]) -> Vec<Option<Tensor>> {
         let [x, w, _b, _y] = kept else { panic!("NarrowHead keeps 4 tensors") };
-        let (flipped, geometry) = Self::transposed_form(w);
-        let (dx, dflipped, db) = crate::autograd::conv_backward(&grads[0], x, &flipped, geometry, x.requires_grad());
-        vec![dx, Some(dflipped.transpose(0, 1).flip([2, 3])), Some(db)]
+        let (dx, dw, db) = Self::gradients(&grads[0], x, w, x.requires_grad());
+        vec![dx, Some(dw), Some(db)]
     }
 }
 
@@ -255,20 +258,18 @@ impl NarrowConv {
 
 /// The decoders' image head as one autograd node, inputs x, the kernels and the bias: a `NarrowConv`
 /// (unpadded; forward the convolution, backward the transposed form's kernels, as `NarrowHead`) of
-/// relu(reflection_pad(x, `PAD`)). Autograd keeps the padded
-/// ReLU output, the convolution's input; the node keeps only x, which the node before keeps as its
-/// output, and recomputes the padding and the ReLU in its backward pass. The same function and
+/// relu(reflection_pad(x, `PAD`)). Autograd keeps the padded ReLU output, the convolution's input;
+/// the node keeps only x, which the node before keeps as its output, and recomputes the padding and
+/// the ReLU in its backward pass. The same function and
 /// gradients as the layers (tested).
 pub struct ReluPadHead<const PAD: i64>;
 
 impl<const PAD: i64> ReluPadHead<PAD> {
-    /// The padded ReLU input, the flipped kernels and the transposed convolution's geometry.
-    fn parts(x: &Tensor, w: &Tensor) -> (Tensor, Tensor, crate::autograd::ConvGeometry) {
+    /// The convolution's input, relu(reflection_pad(x, `PAD`)).
+    fn padded(x: &Tensor) -> Tensor {
         let mut xp = x.reflection_pad2d([PAD; 4]);
         let _ = xp.relu_();
-        let q = w.size()[2] - 1;
-        let geometry = crate::autograd::ConvGeometry { stride: 1, padding: q, output_padding: 0, transposed: true };
-        (xp, w.flip([2, 3]).transpose(0, 1), geometry)
+        xp
     }
 }
 
@@ -277,19 +278,17 @@ impl<const PAD: i64> crate::autograd::Node for ReluPadHead<PAD> {
 
     fn forward(inputs: &[Tensor]) -> (Vec<Tensor>, Vec<Tensor>) {
         let [x, w, b] = inputs else { panic!("ReluPadHead takes 3 inputs") };
-        let mut xp = x.reflection_pad2d([PAD; 4]);
-        let _ = xp.relu_();
-        (vec![xp.conv2d(w, Some(b), [1, 1], [0, 0], [1, 1], 1)], vec![])
+        (vec![Self::padded(x).conv2d(w, Some(b), [1, 1], [0, 0], [1, 1], 1)], vec![])
     }
 
     fn backward(kept: &[Tensor], grads: &[Tensor]) -> Vec<Option<Tensor>> {
         let [x, w, _b, _y] = kept else { panic!("ReluPadHead keeps 4 tensors") };
-        let (xp, flipped, geometry) = Self::parts(x, w);
-        let (dxp, dflipped, db) = crate::autograd::conv_backward(&grads[0], &xp, &flipped, geometry, true);
+        let xp = Self::padded(x);
+        let (dxp, dw, db) = NarrowHead::<0>::gradients(&grads[0], &xp, w, true);
         let dxp = xp.threshold_backward(&dxp.expect("input gradient"), 0.0);
         drop(xp);
         let dx = x.reflection_pad2d_backward(&dxp, [PAD; 4]);
-        vec![Some(dx), Some(dflipped.transpose(0, 1).flip([2, 3])), Some(db)]
+        vec![Some(dx), Some(dw), Some(db)]
     }
 }
 
