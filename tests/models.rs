@@ -333,9 +333,13 @@ fn layer_rewrites_compute_the_same_functions_and_gradients() {
                     );
                 }
             }
-            // Without a graph, the convolution bit for bit.
+            // Without a graph, the convolution bit for bit (the transposed form under
+            // XSTEREO_CONVNORM=autograd).
             let xf = x.detach().to_kind(kind);
-            tch::no_grad(|| assert_eq!(max_abs_diff(&head.forward(&xf), &conv.forward(&xf)), 0.0, "{name}: no graph"));
+            tch::no_grad(|| {
+                let d = max_abs_diff(&head.forward(&xf), &conv.forward(&xf));
+                assert!(d <= if lean { 0.0 } else { 1e-5 }, "{name}: no graph, differs by {d}");
+            });
         }
     }
 }

@@ -187,10 +187,16 @@ impl NarrowConv {
 impl Module for NarrowConv {
     fn forward(&self, x: &Tensor) -> Tensor {
         let c = &self.conv;
-        if x.device() != tch::Device::Cpu || !winograd::records_graph(x, &c.ws) {
+        if x.device() != tch::Device::Cpu {
             return c.forward(x);
         }
-        if !lean_layers() || !matches!(x.kind(), tch::Kind::Float | tch::Kind::Double) || c.ws.kind() != x.kind() {
+        if !lean_layers() {
+            return self.transposed(x);
+        }
+        if !winograd::records_graph(x, &c.ws) {
+            return c.forward(x);
+        }
+        if !matches!(x.kind(), tch::Kind::Float | tch::Kind::Double) || c.ws.kind() != x.kind() {
             return self.transposed(x);
         }
         let Some(b) = c.bs.as_ref() else { return self.transposed(x) };
@@ -260,8 +266,7 @@ impl NarrowConv {
 /// (unpadded; forward the convolution, backward the transposed form's kernels, as `NarrowHead`) of
 /// relu(reflection_pad(x, `PAD`)). Autograd keeps the padded ReLU output, the convolution's input;
 /// the node keeps only x, which the node before keeps as its output, and recomputes the padding and
-/// the ReLU in its backward pass. The same function and
-/// gradients as the layers (tested).
+/// the ReLU in its backward pass. The same function and gradients as the layers (tested).
 pub struct ReluPadHead<const PAD: i64>;
 
 impl<const PAD: i64> ReluPadHead<PAD> {
