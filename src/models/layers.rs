@@ -196,11 +196,10 @@ impl Module for NarrowConv {
         if !winograd::records_graph(x, &c.ws) {
             return c.forward(x);
         }
-        if !matches!(x.kind(), tch::Kind::Float | tch::Kind::Double) || c.ws.kind() != x.kind() {
+        if !node_fits(x, c) {
             return self.transposed(x);
         }
-        let Some(b) = c.bs.as_ref() else { return self.transposed(x) };
-        let inputs = [x, &c.ws, b];
+        let inputs = [x, &c.ws, c.bs.as_ref().expect("bias")];
         match c.padding {
             0 => crate::autograd::apply::<NarrowHead<0>>(&inputs).remove(0),
             1 => crate::autograd::apply::<NarrowHead<1>>(&inputs).remove(0),
@@ -409,8 +408,8 @@ impl crate::autograd::Node for LeanBlock {
     }
 }
 
-/// Whether the translators' convolution + normalisation layers take `ConvNorm` and their image heads
-/// `ReluPadHead` where they record a graph: `XSTEREO_CONVNORM=lean` (or unset) or `autograd` (the
+/// Whether the translators' convolution + normalisation layers take `ConvNorm`, their image heads
+/// `ReluPadHead` and the narrow heads `NarrowHead` where they record a graph: `XSTEREO_CONVNORM=lean` (or unset) or `autograd` (the
 /// layers' own graph; for comparison), read once.
 pub fn lean_layers() -> bool {
     static LEAN: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
@@ -422,18 +421,23 @@ pub fn lean_layers() -> bool {
 /// made the iteration about 5 % slower (128x128 batch 4, four alternating pairs) for the same peak.
 const NODE_CHANNELS: i64 = 64;
 
-/// Whether a layer of the convolution `c` on `x` takes its autograd node: it records a graph, on the
-/// CPU (the nodes' passes are device-agnostic, but only tested there), in fp32 or fp64 with weights of
-/// that kind and a bias, with `NODE_CHANNELS` or more, and `lean_layers()`.
-fn takes_node(x: &Tensor, c: &Conv) -> bool {
-    let s = c.ws.size();
+/// Whether a layer of the convolution `c` on `x` can take an autograd node at any width: it records a
+/// graph, on the CPU (the nodes' passes are device-agnostic, but only tested there), in fp32 or fp64
+/// with weights of that kind and a bias, and `lean_layers()` (`NarrowHead` takes it so).
+fn node_fits(x: &Tensor, c: &Conv) -> bool {
     lean_layers()
-        && s[0].max(s[1]) >= NODE_CHANNELS
         && x.device() == tch::Device::Cpu
         && matches!(x.kind(), tch::Kind::Float | tch::Kind::Double)
         && c.ws.kind() == x.kind()
         && c.bs.is_some()
         && winograd::records_graph(x, &c.ws)
+}
+
+/// Whether a translator layer of the convolution `c` on `x` takes its node (`ConvNorm`,
+/// `ReluPadHead`): `node_fits`, with `NODE_CHANNELS` or more.
+fn takes_node(x: &Tensor, c: &Conv) -> bool {
+    let s = c.ws.size();
+    s[0].max(s[1]) >= NODE_CHANNELS && node_fits(x, c)
 }
 
 /// A convolution and instance normalisation as one autograd node, inputs x, the kernels and the bias:
