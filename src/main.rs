@@ -227,7 +227,8 @@ enum BenchWhat {
     /// The warper and the SMN loss.
     Losses,
     /// The residual blocks' convolution in each of its forms, the whole block as its layers and as one
-    /// autograd node, and the image head.
+    /// autograd node (with either convolution inside), the decoders' resize upsampling both ways, and
+    /// the image head.
     Convs,
     /// Inference with the Winograd forms off and on, alternating pass by pass (`--iters` passes each).
     InferForms,

@@ -259,7 +259,7 @@ fn save_build_again_load_gives_the_same_outputs() {
 
 #[test]
 fn layer_rewrites_compute_the_same_functions_and_gradients() {
-    use xstereo::models::layers::{instance_norm, lrelu, relu_keeping_mask, NarrowConv};
+    use xstereo::models::layers::{instance_norm, lrelu, relu_keeping_mask, space_to_depth_conv, NarrowConv};
     let x = Tensor::randn([2, 8, 12, 10], (Kind::Double, Device::Cpu)).set_requires_grad(true);
     let xf = x.detach().to_kind(Kind::Float).set_requires_grad(true);
     // Leaky ReLU in place on a fresh tensor against max(x, slope x); gradient slope where x <= 0, 1
@@ -315,8 +315,16 @@ fn layer_rewrites_compute_the_same_functions_and_gradients() {
                 let x = x.detach().to_kind(kind).set_requires_grad(needs);
                 let (a, b) = (head.forward(&x), conv.forward(&x));
                 assert_eq!(a.size(), b.size(), "{name}");
-                // The node's forward pass is the convolution itself.
-                let forward_tol = if lean { 0.0 } else { 1e-5 };
+                // The node's forward pass is the convolution itself, or in floats for the 7x7 head
+                // the 4x4 convolution of its space-to-depth input, to rounding.
+                let s2d = lean && kind == Kind::Float && k == 7;
+                let forward_tol = if s2d {
+                    1e-5 * b.abs().max().double_value(&[])
+                } else if lean {
+                    0.0
+                } else {
+                    1e-5
+                };
                 assert!(max_abs_diff(&a, &b) <= forward_tol, "{name}: forward differs by {}", max_abs_diff(&a, &b));
                 let mut inputs = vec![&conv.ws, conv.bs.as_ref().unwrap()];
                 if needs {
@@ -333,13 +341,72 @@ fn layer_rewrites_compute_the_same_functions_and_gradients() {
                     );
                 }
             }
-            // Without a graph, the convolution bit for bit (the transposed form under
+            // Without a graph, the convolution bit for bit, or in floats the 7x7 head as the 4x4
+            // convolution of its space-to-depth input to rounding (the transposed form under
             // XSTEREO_CONVNORM=autograd).
             let xf = x.detach().to_kind(kind);
             tch::no_grad(|| {
-                let d = max_abs_diff(&head.forward(&xf), &conv.forward(&xf));
-                assert!(d <= if lean { 0.0 } else { 1e-5 }, "{name}: no graph, differs by {d}");
+                let want = conv.forward(&xf);
+                let d = max_abs_diff(&head.forward(&xf), &want);
+                let s2d = lean && kind == Kind::Float && k == 7;
+                let tol = if s2d {
+                    1e-5 * want.abs().max().double_value(&[])
+                } else if lean {
+                    0.0
+                } else {
+                    1e-5
+                };
+                assert!(d <= tol, "{name}: no graph, differs by {d}");
+                // The space-to-depth form itself, in double precision too.
+                if k == 7 && pad == 0 {
+                    let d = max_abs_diff(&space_to_depth_conv(&xf, &conv.ws, conv.bs.as_ref()), &want);
+                    let tol = if kind == Kind::Double { 1e-10 } else { 1e-5 };
+                    assert!(d < tol * want.abs().max().double_value(&[]), "{name}: space to depth differs by {d}");
+                }
             });
+        }
+    }
+}
+
+#[test]
+fn the_upsampling_convolution_on_the_small_image_is_the_convolution_of_the_upsampled_one() {
+    use xstereo::models::layers::{gauss_conv, nearest_up_conv};
+    // The decoders' resize layers (u128, u64 at cpu-small's widths, and an odd-sized input), against
+    // nearest x2 then the 3x3 convolution with zero padding 1: forward and every gradient, in double
+    // precision to 1e-10 and in floats to 1e-5 of scale. (Weights at unit scale, so that a tap summed
+    // into the wrong phase moves the result by its own size.)
+    for kind in [Kind::Double, Kind::Float] {
+        let tol = if kind == Kind::Double { 1e-10 } else { 1e-5 };
+        for (n, cin, cout, h, w) in [(2, 32, 16, 8, 8), (1, 16, 8, 16, 16), (1, 3, 2, 5, 7)] {
+            let mut vs = tch::nn::VarStore::new(Device::Cpu);
+            let c = gauss_conv(vs.root() / "u", cin, cout, 3, 1, 1);
+            if kind == Kind::Double {
+                vs.double();
+            }
+            tch::no_grad(|| {
+                c.ws.shallow_clone().copy_(&Tensor::randn_like(&c.ws));
+                c.bs.as_ref().unwrap().shallow_clone().copy_(&Tensor::randn_like(c.bs.as_ref().unwrap()));
+            });
+            let x = Tensor::randn([n, cin, h, w], (kind, Device::Cpu)).set_requires_grad(true);
+            let (got, want) = (nearest_up_conv(&x, &c), c.forward(&x.upsample_nearest2d([2 * h, 2 * w], None, None)));
+            let name = format!("{kind:?} {cin}->{cout} at {h}x{w}");
+            assert_eq!(got.size(), want.size(), "{name}");
+            let scale = want.abs().max().double_value(&[]);
+            assert!(
+                max_abs_diff(&got, &want) < tol * scale,
+                "{name}: forward differs by {}",
+                max_abs_diff(&got, &want)
+            );
+            let weight = Tensor::randn_like(&want);
+            let inputs = [&x, &c.ws, c.bs.as_ref().unwrap()];
+            for (j, (p, q)) in grads(&got, &weight, &inputs).iter().zip(grads(&want, &weight, &inputs)).enumerate() {
+                let s = q.abs().max().double_value(&[]);
+                assert!(
+                    max_abs_diff(p, &q) < tol * s,
+                    "{name}: gradient {j} differs by {} (scale {s})",
+                    max_abs_diff(p, &q)
+                );
+            }
         }
     }
 }
@@ -495,7 +562,7 @@ fn the_residual_blocks_kernel_transform_is_kept_only_for_weights_used_twice_with
 
 #[test]
 fn the_lean_residual_block_has_the_layers_function_and_gradients() {
-    use xstereo::models::layers::ResBlock;
+    use xstereo::models::layers::{node_takes_4x4, ResBlock};
     use xstereo::models::winograd::{forms, serves_same_conv, weight_grad_4x4_fits, Forms};
     // Double precision (the plain convolutions: the Winograd forms take floats), to 1e-10; floats at
     // 128 channels (F(4x4) in the node for the convolutions and the kernels' gradients, where the
@@ -511,35 +578,58 @@ fn the_lean_residual_block_has_the_layers_function_and_gradients() {
             assert!(weight_grad_4x4_fits(&x.reflection_pad2d([1, 1, 1, 1])), "the float case misses F(4x4)");
             assert!(serves_same_conv(&x));
         }
-        let (want, got) = (block.layers(&x), block.lean(&x));
+        let want = block.layers(&x);
         let scale = want.abs().max().double_value(&[]);
-        assert!(max_abs_diff(&got, &want) < tol * scale, "{kind:?}: forward differs by {}", max_abs_diff(&got, &want));
         let weight = Tensor::randn_like(&want);
         let mut inputs = vec![x.shallow_clone()];
         inputs.extend(vs.trainable_variables());
         let refs: Vec<&Tensor> = inputs.iter().collect();
         let want_g = grads(&want, &weight, &refs);
-        // Each gradient at its own scale, and at least the input gradient's (the biases' are zero in
-        // truth). In floats an activation within rounding of zero can fall on the other side of the
-        // ReLU in one of the two forms, which moves the gradient of that element by its own size: there
-        // the difference is measured as a whole (its norm against the gradient's), not element by element.
-        let floor = want_g[0].abs().max().double_value(&[]);
-        let norm = |t: &Tensor| t.square().sum(Kind::Double).sqrt().double_value(&[]);
-        for (i, (g, wg)) in grads(&got, &weight, &refs).iter().zip(want_g).enumerate() {
-            if kind == Kind::Double {
-                let s = wg.abs().max().double_value(&[]).max(floor);
-                assert!(max_abs_diff(g, &wg) < tol * s, "gradient {i} differs by {} (scale {s})", max_abs_diff(g, &wg));
-            } else {
-                let (d, s) = (norm(&(g - &wg)), norm(&wg).max(floor));
-                assert!(d < 20.0 * tol * s, "float gradient {i} differs by {d} in norm (of {s})");
+        // The node with F(4x4) convolutions and with libtorch's, whichever the machine takes.
+        for f4 in [true, false] {
+            let got = block.lean_with(&x, f4);
+            assert!(
+                max_abs_diff(&got, &want) < tol * scale,
+                "{kind:?} f4 {f4}: forward differs by {}",
+                max_abs_diff(&got, &want)
+            );
+            // Each gradient at its own scale, and at least the input gradient's (the biases' are zero in
+            // truth). In floats an activation within rounding of zero can fall on the other side of the
+            // ReLU in one of the two forms, which moves the gradient of that element by its own size: there
+            // the difference is measured as a whole (its norm against the gradient's), not element by element.
+            let floor = want_g[0].abs().max().double_value(&[]);
+            let norm = |t: &Tensor| t.square().sum(Kind::Double).sqrt().double_value(&[]);
+            for (i, (g, wg)) in grads(&got, &weight, &refs).iter().zip(&want_g).enumerate() {
+                if kind == Kind::Double {
+                    let s = wg.abs().max().double_value(&[]).max(floor);
+                    assert!(
+                        max_abs_diff(g, wg) < tol * s,
+                        "f4 {f4}: gradient {i} differs by {} (scale {s})",
+                        max_abs_diff(g, wg)
+                    );
+                } else {
+                    let (d, s) = (norm(&(g - wg)), norm(wg).max(floor));
+                    assert!(d < 20.0 * tol * s, "f4 {f4}: float gradient {i} differs by {d} in norm (of {s})");
+                }
             }
         }
-        // The block takes the node where it records a graph and F(4x4) serves it (unless
-        // XSTEREO_RESBLOCK=autograd), its layers elsewhere.
+        // The block takes the node where it records a graph and F(4x4) would serve it (unless
+        // XSTEREO_RESBLOCK=autograd), its convolutions F(4x4) where the machine takes the forms
+        // everywhere, libtorch's otherwise; its layers elsewhere.
         if std::env::var("XSTEREO_RESBLOCK").is_err() {
             let lean = kind == Kind::Float && forms() != Forms::Off;
-            assert_eq!(max_abs_diff(&block.forward(&x), if lean { &got } else { &want }), 0.0);
+            let node = block.lean_with(&x, node_takes_4x4(&x));
+            assert_eq!(max_abs_diff(&block.forward(&x), if lean { &node } else { &want }), 0.0);
         }
+    }
+    // Under `frozen` (AVX-512) the node's convolutions are F(4x4) from twice as many 4x4 tiles as
+    // channels on (512x384 at the paper's widths, batch 1), libtorch's below (256x192); under `on`
+    // always F(4x4).
+    let at = |h: i64, w: i64| node_takes_4x4(&Tensor::zeros([1, 256, h, w], (Kind::Float, Device::Cpu)));
+    match forms() {
+        Forms::Frozen => assert!(!at(48, 64) && at(96, 128)),
+        Forms::On => assert!(at(48, 64) && at(96, 128)),
+        Forms::Off => assert!(!at(48, 64) && !at(96, 128)),
     }
     // A failure inside the node's pass comes back as a panic with the message, not an abort.
     let vs = tch::nn::VarStore::new(Device::Cpu);

@@ -410,8 +410,20 @@ pub fn bench_convs(
     put("res_block_autograd", time_forward_backward(device, iters, &ins, &|| block.layers(&x)));
     if device == Device::Cpu {
         put("res_block_lean", time_forward_backward(device, iters, &ins, &|| block.lean(&x)));
+        put("res_block_lean_4x4", time_forward_backward(device, iters, &ins, &|| block.lean_with(&x, true)));
+        put("res_block_lean_libtorch", time_forward_backward(device, iters, &ins, &|| block.lean_with(&x, false)));
     }
-    let c64 = ch(64, width);
+    // The decoders' u64 layer under `stn_upsample = "resize"`: nearest x2 then the convolution, and
+    // the same on the small image (`nearest_up_conv`).
+    let (c128, c64) = (ch(128, width), ch(64, width));
+    let up = crate::models::layers::gauss_conv(vs.root() / "up", c128, c64, 3, 1, 1);
+    let x = Tensor::randn([n, c128, h / 2, w / 2], opts).set_requires_grad(true);
+    let ins = [&x, &up.ws];
+    let upsampled = || up.forward(&x.upsample_nearest2d([h, w], None, None));
+    let small = || crate::models::layers::nearest_up_conv(&x, &up);
+    put("up_resize_libtorch", time_forward_backward(device, iters, &ins, &upsampled));
+    put("up_resize_small_image", time_forward_backward(device, iters, &ins, &small));
+    let up_no_graph = [("libtorch", no_graph(&upsampled)), ("small_image", no_graph(&small))];
     let head = NarrowConv::new(vs.root() / "head", c64, 3, 7, 0);
     let x = Tensor::randn([n, c64, h + 6, w + 6], opts).set_requires_grad(true);
     let ins = [&x, &head.conv.ws];
@@ -420,6 +432,14 @@ pub fn bench_convs(
     put("head_transposed", time_forward_backward(device, iters, &ins, &|| head.transposed(&x)));
     out.insert("head_libtorch_no_graph_s".into(), serde_json::json!(no_graph(&|| head.conv.forward(&x))));
     out.insert("head_transposed_no_graph_s".into(), serde_json::json!(no_graph(&|| head.transposed(&x))));
+    // (An input that needs no gradient, as at inference: `NarrowConv` tells a graph by its inputs.)
+    let xd = x.detach();
+    out.insert("head_narrow_conv_no_graph_s".into(), serde_json::json!(no_graph(&|| head.forward(&xd))));
+    for (name, t) in up_no_graph {
+        out.insert(format!("up_resize_{name}_no_graph_s"), serde_json::json!(t));
+    }
+    let s2d = || crate::models::layers::space_to_depth_conv(&xd, &head.conv.ws, head.conv.bs.as_ref());
+    out.insert("head_space_to_depth_no_graph_s".into(), serde_json::json!(no_graph(&s2d)));
     for (name, t) in unrecorded {
         out.insert(format!("res_conv_{name}_no_graph_s"), serde_json::json!(t));
     }

@@ -75,6 +75,37 @@ pub fn gauss_conv(p: nn::Path, cin: i64, cout: i64, k: i64, stride: i64, padding
     conv(p, cin, cout, k, cfg)
 }
 
+/// The 3x3 convolution `c` (stride 1, zero padding 1) of `x` upsampled x2 by nearest neighbours,
+/// computed on `x` itself (`model.stn_upsample = "resize"`). Each output pixel of a 2x2 block (row
+/// phase a, column phase b) sees the upsampled copies of a 2x2 neighbourhood of `x`: on each axis,
+/// phase 0 takes the kernel's first tap at the pixel before and the sum of the other two at the pixel
+/// itself, phase 1 the sum of the first two at the pixel and the last tap at the pixel after. So the
+/// four phases are one 3x3 convolution of `x` (zero padding 1) with the taps summed by phase
+/// (`phase_kernels`, 4 Cout outputs), interleaved by `pixel_shuffle(2)`: the same function (tested),
+/// without the upsampled input and with four times the output channels, where oneDNN's kernels for
+/// few output channels are slow (cpu-small's 16 -> 8 at 128x128, batch 4, forward + backward: 3.3
+/// against 14.9 ms in a PyTorch micro-benchmark; batch 1 forward 0.46 against 1.58).
+pub fn nearest_up_conv(x: &Tensor, c: &Conv) -> Tensor {
+    assert!(
+        !c.transposed && c.stride == 1 && c.padding == 1 && c.ws.size()[2..] == [3, 3],
+        "a 3x3 convolution, padding 1"
+    );
+    let (w, b) = c.weights_for(x);
+    let co = w.size()[0];
+    let b = b.map(|b| b.unsqueeze(1).expand([co, 4], false).reshape([4 * co]));
+    x.conv2d(&phase_kernels(&w), b.as_ref(), [1, 1], [1, 1], [1, 1], 1).pixel_shuffle(2)
+}
+
+/// The kernels of `nearest_up_conv`'s four phases, [4 Co, Ci, 3, 3] from `w` [Co, Ci, 3, 3]: output
+/// channel 4 o + 2 a + b (`pixel_shuffle`'s order) is M_a w M_b^T, where M_0 and M_1 map the kernel's
+/// three taps on the upsampled axis to the pixels before, at and after on `x`'s.
+fn phase_kernels(w: &Tensor) -> Tensor {
+    let m: [f64; 18] = [1., 0., 0., 0., 1., 1., 0., 0., 0., 0., 0., 0., 1., 1., 0., 0., 0., 1.];
+    let m = Tensor::from_slice(&m).reshape([2, 3, 3]).to_kind(w.kind()).to_device(w.device());
+    let s = w.size();
+    Tensor::einsum("atk,oikl,bsl->oabits", &[&m, w, &m], None::<&[i64]>).reshape([4 * s[0], s[1], 3, 3])
+}
+
 /// ConvTranspose 3x3, stride 2, padding 1, output_padding 1 (exact x2 upsampling), N(0, 0.02).
 pub fn gauss_upconv(p: nn::Path, cin: i64, cout: i64) -> Conv {
     let cfg = nn::ConvTransposeConfig {
@@ -161,8 +192,9 @@ pub fn lrelu(mut x: Tensor, slope: f64) -> Tensor {
 /// in the transposed form against 0.48 s plain (2026-12 hosts; `bench --what convs`); on the
 /// 2026-12-24 Zen 5 the plain forward pass is 2-2.5x faster than the transposed one at cpu-small's 8
 /// channels (128x128) and level at 64, so the node's forward pass and every pass without a graph take
-/// it. Under `XSTEREO_CONVNORM=autograd` the transposed form throughout (the layer before 2026-12-24).
-/// The same function as `conv.forward` (tested).
+/// it (`head_forward`: the 7x7 heads as `space_to_depth_conv`). Under `XSTEREO_CONVNORM=autograd` the
+/// transposed form throughout (the layer before 2026-12-24). The same function as `conv.forward`
+/// (tested).
 #[derive(Debug)]
 pub struct NarrowConv {
     pub conv: Conv,
@@ -194,7 +226,10 @@ impl Module for NarrowConv {
             return self.transposed(x);
         }
         if !winograd::records_graph(x, &c.ws) {
-            return c.forward(x);
+            return match c.weights_for(x) {
+                (w, Some(b)) => head_forward(x, &w, &b, c.padding),
+                _ => c.forward(x),
+            };
         }
         if !node_fits(x, c) {
             return self.transposed(x);
@@ -208,10 +243,60 @@ impl Module for NarrowConv {
     }
 }
 
+/// A narrow head's forward pass, the stride-1 convolution of `x` with `w`, `b` (zero padding
+/// `padding`): `space_to_depth_conv` for a 7x7 kernel without padding on an fp32 input of even sides
+/// (the decoders' image heads), libtorch's convolution otherwise. `NarrowConv` without a graph and the
+/// head nodes' forward passes all take it, so a translation rounds the same with a graph and without.
+fn head_forward(x: &Tensor, w: &Tensor, b: &Tensor, padding: i64) -> Tensor {
+    let s = x.size();
+    let s2d = x.kind() == tch::Kind::Float && padding == 0 && w.size()[2..] == [7, 7] && s.len() == 4;
+    if s2d && s[2] % 2 == 0 && s[3] % 2 == 0 {
+        space_to_depth_conv(x, w, Some(b))
+    } else {
+        x.conv2d(w, Some(b), [1, 1], [padding, padding], [1, 1], 1)
+    }
+}
+
+/// The 7x7 convolution of `x` with `w`, `b` (stride 1, no padding) as a 4x4 convolution of
+/// `pixel_unshuffle(x, 2)` (each 2x2 block's pixels as 4 Ci channels, half the sides) with the
+/// kernel's taps arranged by output phase (`space_to_depth_kernels`, 4 Co outputs), interleaved by
+/// `pixel_shuffle(2)`: the same function (tested), with four times the channels on both sides, where
+/// oneDNN's kernels for 1-3 output channels are slow. It multiplies 64/49 as many taps (the kernel
+/// zero-padded to 8x8). PyTorch micro-benchmarks without a graph (the Zen 5, 2 threads): 8 -> 3 at
+/// 128x128 batch 1, 0.49 against 0.63 ms, 8 -> 1 0.44 against 0.62; 64 -> 3 at 192x192 8.2-10.2
+/// against 12.9-13.7 ms, 64 -> 1 9.9-11.0 against 18.2-20.8; level at 384x384.
+pub fn space_to_depth_conv(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
+    let co = w.size()[0];
+    let b = b.map(|b| b.unsqueeze(1).expand([co, 4], false).reshape([4 * co]));
+    x.pixel_unshuffle(2).conv2d(&space_to_depth_kernels(w), b.as_ref(), [1, 1], [0, 0], [1, 1], 1).pixel_shuffle(2)
+}
+
+/// `space_to_depth_conv`'s kernels, [4 Co, 4 Ci, 4, 4] from `w` [Co, Ci, 7, 7]: output channel
+/// 4 o + 2 a + b (`pixel_shuffle`'s order; a, b the output pixel's row and column phase), input channel
+/// 4 c + 2 p + q (`pixel_unshuffle`'s), tap (ty, tx) is w's tap (2 ty + p - a, 2 tx + q - b), zero
+/// where that falls outside 0..7.
+fn space_to_depth_kernels(w: &Tensor) -> Tensor {
+    let mut sel = [0f64; 2 * 2 * 4 * 7];
+    for a in 0..2 {
+        for p in 0..2 {
+            for t in 0..4 {
+                let d = 2 * t + p - a;
+                if (0..7).contains(&d) {
+                    sel[((a * 2 + p) * 4 + t) as usize * 7 + d as usize] = 1.0;
+                }
+            }
+        }
+    }
+    let sel = Tensor::from_slice(&sel).reshape([2, 2, 4, 7]).to_kind(w.kind()).to_device(w.device());
+    let s = w.size();
+    Tensor::einsum("apyd,bqxe,ocde->oabcpqyx", &[&sel, &sel, w], None::<&[i64]>).reshape([4 * s[0], 4 * s[1], 4, 4])
+}
+
 /// A `NarrowConv` where it records a graph, as one autograd node, inputs x, the kernels and the bias:
-/// the convolution (zero padding `P`) forward; backward, libtorch's convolution backward pass of the
-/// transposed form (`autograd::conv_backward`, the flipped kernels, padding k - 1 - P), whose gradients
-/// are those of the convolution. It keeps what autograd would (x and the weights).
+/// the convolution (zero padding `P`) forward (`head_forward`); backward, libtorch's convolution
+/// backward pass of the transposed form (`autograd::conv_backward`, the flipped kernels, padding
+/// k - 1 - P), whose gradients are those of the convolution. It keeps what autograd would (x and the
+/// weights).
 pub struct NarrowHead<const P: i64>;
 
 impl<const P: i64> NarrowHead<P> {
@@ -232,7 +317,7 @@ impl<const P: i64> crate::autograd::Node for NarrowHead<P> {
 
     fn forward(inputs: &[Tensor]) -> (Vec<Tensor>, Vec<Tensor>) {
         let [x, w, b] = inputs else { panic!("NarrowHead takes 3 inputs") };
-        (vec![x.conv2d(w, Some(b), [1, 1], [P, P], [1, 1], 1)], vec![])
+        (vec![head_forward(x, w, b, P)], vec![])
     }
 
     fn backward(kept: &[Tensor], grads: &[Tensor]) -> Vec<Option<Tensor>> {
@@ -262,7 +347,8 @@ impl NarrowConv {
 }
 
 /// The decoders' image head as one autograd node, inputs x, the kernels and the bias: a `NarrowConv`
-/// (unpadded; forward the convolution, backward the transposed form's kernels, as `NarrowHead`) of
+/// (unpadded; forward the convolution as `head_forward`, backward the transposed form's kernels, as
+/// `NarrowHead`) of
 /// relu(reflection_pad(x, `PAD`)). Autograd keeps the padded ReLU output, the convolution's input;
 /// the node keeps only x, which the node before keeps as its output, and recomputes the padding and
 /// the ReLU in its backward pass. The same function and gradients as the layers (tested).
@@ -282,7 +368,7 @@ impl<const PAD: i64> crate::autograd::Node for ReluPadHead<PAD> {
 
     fn forward(inputs: &[Tensor]) -> (Vec<Tensor>, Vec<Tensor>) {
         let [x, w, b] = inputs else { panic!("ReluPadHead takes 3 inputs") };
-        (vec![Self::padded(x).conv2d(w, Some(b), [1, 1], [0, 0], [1, 1], 1)], vec![])
+        (vec![head_forward(&Self::padded(x), w, b, 0)], vec![])
     }
 
     fn backward(kept: &[Tensor], grads: &[Tensor]) -> Vec<Option<Tensor>> {
@@ -323,18 +409,35 @@ fn lean_setting(var: &str) -> bool {
     }
 }
 
+/// Whether `LeanBlock`'s convolutions take F(4x4) for the block's input `x` [N, C, H, W]: where the
+/// machine takes the forms everywhere (`Forms::On`), and under `Frozen` (AVX-512) where the block has
+/// at least twice as many 4x4 tiles as channels, N (H/4) (W/4) >= 2 C. Measured on a Zen 5 (AVX-512):
+/// at 256x192 batch 1 (192 tiles for 256 channels) libtorch's convolutions gave the iteration 0.96 of
+/// F(4x4)'s time and 0.93 of its peak; at 512x384 (768 tiles) F(4x4) kept the time it had
+/// (libtorch's there 1.12x on the pairs' median, for a peak 0.84x).
+pub fn node_takes_4x4(x: &Tensor) -> bool {
+    let s = x.size();
+    match winograd::forms() {
+        winograd::Forms::On => true,
+        winograd::Forms::Frozen => s.len() == 4 && s[0] * (s[2] / 4) * (s[3] / 4) >= 2 * s[1],
+        winograd::Forms::Off => false,
+    }
+}
+
 /// The residual block (`ResBlock`) as one autograd node, inputs x, conv1's weight and bias, conv2's
 /// weight and bias: out = x + IN(conv2(relu(pad(IN(conv1(pad(x))))))). Autograd would keep both padded
 /// convolution inputs (or a Winograd form's transformed inputs, 1.5-2x each), both normalisations'
 /// inputs and a ReLU mask, four to six of the block's activations; the node keeps one, the first
 /// normalisation's output h1, with the two normalisations' inverse deviations (one number per channel)
 /// beside x and the output, which the blocks before and after keep anyway. Its backward pass
-/// recomputes the rest: the second normalisation's output as out - x, the ReLU and the paddings. The
-/// convolutions, forward and for the input's gradient, take `winograd::conv3x3_kept` without a graph
-/// (F(4x4) where the machine's forms allow), the weights' gradients F(4x4) too where it serves
-/// (`weight_grad`), else libtorch's convolution backward (`autograd::conv_backward`). The same
-/// function and gradients as the layers (tested).
-pub struct LeanBlock;
+/// recomputes the rest: the second normalisation's output as out - x, the ReLU and the paddings.
+/// With `F4` (`node_takes_4x4`) the convolutions, forward and for the input's gradient, take
+/// `winograd::conv3x3_kept` without a graph (F(4x4)), the weights' gradients F(4x4) too where it
+/// serves (`conv_grads`); without, libtorch's convolution, forward and backward
+/// (`autograd::conv_backward`, the input's and the weights' gradients in one call), for blocks too
+/// small for F(4x4) to beat oneDNN's own kernels on an AVX-512 CPU, where its transforms' buffers
+/// also raise the peak. The same function and gradients as the layers either way (tested).
+pub struct LeanBlock<const F4: bool>;
 
 const PAD: [i64; 4] = [1, 1, 1, 1];
 
@@ -351,42 +454,55 @@ fn norm_backward(g: &Tensor, y: &Tensor, rstd: &Tensor) -> Tensor {
     crate::autograd::instance_norm_backward(g, y, rstd)
 }
 
-/// The 3x3 convolution of the padded input without a graph, under the machine's forms.
-fn conv_no_graph(xp: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
-    winograd::conv3x3_kept(xp, w, b, winograd::forms(), None)
+/// The 3x3 convolution of the padded input without a graph: F(4x4) under the machine's forms where
+/// `f4`, libtorch's otherwise.
+fn conv_no_graph(xp: &Tensor, w: &Tensor, b: Option<&Tensor>, f4: bool) -> Tensor {
+    if f4 {
+        winograd::conv3x3_kept(xp, w, b, winograd::forms(), None)
+    } else {
+        xp.conv2d(w, b, [1, 1], [0, 0], [1, 1], 1)
+    }
 }
 
 /// The gradient of `conv_no_graph(xp, w, ..)` with respect to `xp`, given the output's gradient `g`:
 /// the full correlation of `g` with the kernels turned by 180 degrees and transposed. `g` is padded by
 /// 2 on each side, and on the bottom and right by up to 3 more so that F(4x4) fits (cut off after).
-fn conv_input_grad(g: &Tensor, w: &Tensor) -> Tensor {
+fn conv_input_grad_4x4(g: &Tensor, w: &Tensor) -> Tensor {
     let s = g.size();
     let (h, wd) = (s[2] + 2, s[3] + 2);
     let (eh, ew) = ((4 - h % 4) % 4, (4 - wd % 4) % 4);
     let gp = g.constant_pad_nd([2, 2 + ew, 2, 2 + eh]);
     let wt = w.flip([2, 3]).transpose(0, 1);
-    conv_no_graph(&gp, &wt, None).narrow(2, 0, h).narrow(3, 0, wd)
+    conv_no_graph(&gp, &wt, None, true).narrow(2, 0, h).narrow(3, 0, wd)
 }
 
-/// The kernels' and bias's gradients of `conv_no_graph(xp, w, ..)` given the output's gradient `g`:
-/// F(4x4) where it serves (`winograd::weight_grad_4x4`), libtorch's convolution backward elsewhere.
-fn weight_grad(g: &Tensor, xp: &Tensor, w: &Tensor) -> (Tensor, Tensor) {
-    if winograd::weight_grad_4x4_fits(xp) {
+/// The gradients of `conv_no_graph(xp, w, .., f4)` given the output's gradient `g`: the padded
+/// input's, the kernels' and the bias's. Where `f4`, the input's as F(4x4)'s correlation
+/// (`conv_input_grad_4x4`) and the kernels' F(4x4) too where it serves (`winograd::weight_grad_4x4`);
+/// libtorch's convolution backward for the rest.
+fn conv_grads(g: &Tensor, xp: &Tensor, w: &Tensor, f4: bool) -> (Tensor, Tensor, Tensor) {
+    let conv = crate::autograd::ConvGeometry::conv(1, 0);
+    if !f4 {
+        let (gi, gw, gb) = crate::autograd::conv_backward(g, xp, w, conv, true);
+        return (gi.expect("the input's gradient was asked for"), gw, gb);
+    }
+    let (gw, gb) = if winograd::weight_grad_4x4_fits(xp) {
         winograd::weight_grad_4x4(g, xp)
     } else {
-        let (_, gw, gb) = crate::autograd::conv_backward(g, xp, w, crate::autograd::ConvGeometry::conv(1, 0), false);
+        let (_, gw, gb) = crate::autograd::conv_backward(g, xp, w, conv, false);
         (gw, gb)
-    }
+    };
+    (conv_input_grad_4x4(g, w), gw, gb)
 }
 
-impl crate::autograd::Node for LeanBlock {
+impl<const F4: bool> crate::autograd::Node for LeanBlock<F4> {
     const OUTPUTS: usize = 1;
 
     fn forward(inputs: &[Tensor]) -> (Vec<Tensor>, Vec<Tensor>) {
         let [x, w1, b1, w2, b2] = inputs else { panic!("LeanBlock takes 5 inputs") };
-        let (h1, rstd1) = norm_with_rstd(&conv_no_graph(&x.reflection_pad2d(PAD), w1, Some(b1)));
+        let (h1, rstd1) = norm_with_rstd(&conv_no_graph(&x.reflection_pad2d(PAD), w1, Some(b1), F4));
         let z = h1.reflection_pad2d(PAD).relu();
-        let (h2, rstd2) = norm_with_rstd(&conv_no_graph(&z, w2, Some(b2)));
+        let (h2, rstd2) = norm_with_rstd(&conv_no_graph(&z, w2, Some(b2), F4));
         (vec![x + h2], vec![h1, rstd1, rstd2])
     }
 
@@ -395,15 +511,15 @@ impl crate::autograd::Node for LeanBlock {
         let g = &grads[0];
         let dc2 = norm_backward(g, &(out - x), rstd2);
         let z = h1.reflection_pad2d(PAD).relu();
-        let (dw2, db2) = weight_grad(&dc2, &z, w2);
-        let dz = z.threshold_backward(&conv_input_grad(&dc2, w2), 0.0);
-        drop(z);
+        let (dzp, dw2, db2) = conv_grads(&dc2, &z, w2, F4);
+        let dz = z.threshold_backward(&dzp, 0.0);
+        drop((z, dzp));
         let dc1 = norm_backward(&h1.reflection_pad2d_backward(&dz, PAD), h1, rstd1);
         drop(dz);
         let xp = x.reflection_pad2d(PAD);
-        let (dw1, db1) = weight_grad(&dc1, &xp, w1);
+        let (dxp, dw1, db1) = conv_grads(&dc1, &xp, w1, F4);
         drop(xp);
-        let dx = g + x.reflection_pad2d_backward(&conv_input_grad(&dc1, w1), PAD);
+        let dx = g + x.reflection_pad2d_backward(&dxp, PAD);
         vec![Some(dx), Some(dw1), Some(db1), Some(dw2), Some(db2)]
     }
 }
@@ -550,10 +666,11 @@ impl ResBlock {
 }
 
 impl Module for ResBlock {
-    /// Where a graph is recorded and F(4x4) serves the block's convolutions (the CPU, fp32, 128
-    /// channels or more, sides multiples of 4, the forms not `off`: the paper's widths; and
-    /// `XSTEREO_RESBLOCK` is not `autograd`), one autograd node (`LeanBlock`) that keeps one activation
-    /// of its own for the backward pass where the layers keep four to six. At cpu-small's 32 channels,
+    /// Where a graph is recorded at the sizes where F(4x4) would serve the block's convolutions (the
+    /// CPU, fp32, 128 channels or more, sides multiples of 4, the forms not `off`: the paper's widths;
+    /// and `XSTEREO_RESBLOCK` is not `autograd`), one autograd node (`LeanBlock`, its convolutions
+    /// F(4x4) or libtorch's as `lean` chooses) that keeps one activation of its own for the backward
+    /// pass where the layers keep four to six. At cpu-small's 32 channels,
     /// where the plain convolution serves, its written-out backward pass was 12 % slower than
     /// autograd's (step g) for a peak 7 % lower that the preset does not need. Otherwise the layers
     /// themselves: the convolutions go through `winograd::conv3x3` (Winograd's form where it is the
@@ -570,11 +687,21 @@ impl Module for ResBlock {
 }
 
 impl ResBlock {
-    /// The block as one `LeanBlock` node (fp32 or fp64 weights and input of one kind).
+    /// The block as one `LeanBlock` node (fp32 or fp64 weights and input of one kind), its
+    /// convolutions as `node_takes_4x4` chooses.
     pub fn lean(&self, x: &Tensor) -> Tensor {
+        self.lean_with(x, node_takes_4x4(x))
+    }
+
+    /// `lean` with the node's convolutions F(4x4) (`f4`) or libtorch's, whatever the machine's forms.
+    pub fn lean_with(&self, x: &Tensor, f4: bool) -> Tensor {
         let (b1, b2) = (self.conv1.bs.as_ref().expect("bias"), self.conv2.bs.as_ref().expect("bias"));
         let inputs = [x, &self.conv1.ws, b1, &self.conv2.ws, b2];
-        crate::autograd::apply::<LeanBlock>(&inputs).remove(0)
+        if f4 {
+            crate::autograd::apply::<LeanBlock<true>>(&inputs).remove(0)
+        } else {
+            crate::autograd::apply::<LeanBlock<false>>(&inputs).remove(0)
+        }
     }
 
     /// The block as its layers, for autograd to differentiate.

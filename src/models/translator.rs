@@ -13,7 +13,8 @@
 //! slowly; reconstructions (same spectrum) do not use it.
 
 use super::layers::{
-    ch, conv_norm, gauss_conv, gauss_upconv, instance_norm, kaiming_conv, zero_conv, Conv, NarrowConv, ResBlock,
+    ch, conv_norm, gauss_conv, gauss_upconv, instance_norm, kaiming_conv, nearest_up_conv, zero_conv, Conv, NarrowConv,
+    ResBlock,
 };
 use crate::config::{ModelConfig, Translator, Upsample};
 use tch::nn::{self, Module};
@@ -77,9 +78,8 @@ impl Up {
         match self {
             Up::Transpose(c) => conv_norm(c, x, relu),
             Up::Resize(c) => {
-                let s = x.size();
                 let x = if relu { x.relu() } else { x.shallow_clone() };
-                instance_norm(&c.forward(&x.upsample_nearest2d([s[2] * 2, s[3] * 2], None, None)))
+                instance_norm(&nearest_up_conv(&x, c))
             }
         }
     }
