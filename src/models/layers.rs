@@ -83,17 +83,21 @@ pub fn gauss_conv(p: nn::Path, cin: i64, cout: i64, k: i64, stride: i64, padding
 /// four phases are one 3x3 convolution of `x` (zero padding 1) with the taps summed by phase
 /// (`phase_kernels`, 4 Cout outputs), interleaved by `pixel_shuffle(2)`: the same function (tested),
 /// without the upsampled input and with four times the output channels, where oneDNN's kernels for
-/// few output channels are slow (cpu-small's 16 -> 8 at 128x128, batch 4, forward + backward: 3.3
-/// against 14.9 ms in a PyTorch micro-benchmark; batch 1 forward 0.46 against 1.58).
+/// few output channels are slow (`bench --what convs`, cpu-small's 16 -> 8 at 128x128: batch 4
+/// forward + backward 3.0-3.3 against 5.8-6.7 ms, batch 1 without a graph 0.33-0.43 against
+/// 0.39-0.48 ms).
 pub fn nearest_up_conv(x: &Tensor, c: &Conv) -> Tensor {
     assert!(
         !c.transposed && c.stride == 1 && c.padding == 1 && c.ws.size()[2..] == [3, 3],
         "a 3x3 convolution, padding 1"
     );
     let (w, b) = c.weights_for(x);
-    let co = w.size()[0];
-    let b = b.map(|b| b.unsqueeze(1).expand([co, 4], false).reshape([4 * co]));
-    x.conv2d(&phase_kernels(&w), b.as_ref(), [1, 1], [1, 1], [1, 1], 1).pixel_shuffle(2)
+    x.conv2d(&phase_kernels(&w), phase_bias(b.as_ref()).as_ref(), [1, 1], [1, 1], [1, 1], 1).pixel_shuffle(2)
+}
+
+/// Each output channel's bias repeated for its four phases (`pixel_shuffle`'s order, 4 o + phase).
+fn phase_bias(b: Option<&Tensor>) -> Option<Tensor> {
+    b.map(|b| b.unsqueeze(1).expand([b.size()[0], 4], false).reshape([-1]))
 }
 
 /// The kernels of `nearest_up_conv`'s four phases, [4 Co, Ci, 3, 3] from `w` [Co, Ci, 3, 3]: output
@@ -262,13 +266,12 @@ fn head_forward(x: &Tensor, w: &Tensor, b: &Tensor, padding: i64) -> Tensor {
 /// kernel's taps arranged by output phase (`space_to_depth_kernels`, 4 Co outputs), interleaved by
 /// `pixel_shuffle(2)`: the same function (tested), with four times the channels on both sides, where
 /// oneDNN's kernels for 1-3 output channels are slow. It multiplies 64/49 as many taps (the kernel
-/// zero-padded to 8x8). PyTorch micro-benchmarks without a graph (the Zen 5, 2 threads): 8 -> 3 at
-/// 128x128 batch 1, 0.49 against 0.63 ms, 8 -> 1 0.44 against 0.62; 64 -> 3 at 192x192 8.2-10.2
-/// against 12.9-13.7 ms, 64 -> 1 9.9-11.0 against 18.2-20.8; level at 384x384.
+/// zero-padded to 8x8). `bench --what convs` without a graph (the Zen 5, 2 threads): 8 -> 3 at
+/// 128x128 batch 1, 0.49-0.60 against 0.63-0.69 ms, batch 4 1.51-1.60 against 2.38-2.55; 64 -> 3 at
+/// 256x192 10.8 against 15.2 ms, at 512x384 41-49 against 60-68.
 pub fn space_to_depth_conv(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
-    let co = w.size()[0];
-    let b = b.map(|b| b.unsqueeze(1).expand([co, 4], false).reshape([4 * co]));
-    x.pixel_unshuffle(2).conv2d(&space_to_depth_kernels(w), b.as_ref(), [1, 1], [0, 0], [1, 1], 1).pixel_shuffle(2)
+    let k = space_to_depth_kernels(w);
+    x.pixel_unshuffle(2).conv2d(&k, phase_bias(b).as_ref(), [1, 1], [0, 0], [1, 1], 1).pixel_shuffle(2)
 }
 
 /// `space_to_depth_conv`'s kernels, [4 Co, 4 Ci, 4, 4] from `w` [Co, Ci, 7, 7]: output channel
@@ -348,10 +351,10 @@ impl NarrowConv {
 
 /// The decoders' image head as one autograd node, inputs x, the kernels and the bias: a `NarrowConv`
 /// (unpadded; forward the convolution as `head_forward`, backward the transposed form's kernels, as
-/// `NarrowHead`) of
-/// relu(reflection_pad(x, `PAD`)). Autograd keeps the padded ReLU output, the convolution's input;
-/// the node keeps only x, which the node before keeps as its output, and recomputes the padding and
-/// the ReLU in its backward pass. The same function and gradients as the layers (tested).
+/// `NarrowHead`) of relu(reflection_pad(x, `PAD`)). Autograd keeps the padded ReLU output, the
+/// convolution's input; the node keeps only x, which the node before keeps as its output, and
+/// recomputes the padding and the ReLU in its backward pass. The same function and gradients as the
+/// layers (tested).
 pub struct ReluPadHead<const PAD: i64>;
 
 impl<const PAD: i64> ReluPadHead<PAD> {
