@@ -566,7 +566,12 @@ fn the_lean_residual_block_has_the_layers_function_and_gradients() {
     use xstereo::models::winograd::{forms, serves_same_conv, weight_grad_4x4_fits, Forms};
     // Double precision (the plain convolutions: the Winograd forms take floats), to 1e-10; floats at
     // 128 channels (F(4x4) in the node for the convolutions and the kernels' gradients, where the
-    // machine takes the forms; the row form in the layers' graph), to F(4x4)'s rounding.
+    // machine takes the forms; the row form in the layers' graph), to F(4x4)'s rounding. Seeded; and
+    // the floats' bound (below) is 1e-2 of the gradient's norm: in one unseeded draw of about fifteen
+    // enough activations fell within F(4x4)'s rounding of the ReLU's kink that the input gradient's
+    // norm moved by 2-5e-3 of itself (3 of 40 runs at 1e-3 failed). A wrong or missing term moves it
+    // by its own size, and double precision is held to 1e-10.
+    tch::manual_seed(15);
     for (kind, n, c, h, w, tol) in [(Kind::Double, 2, 6, 8, 10, 1e-10), (Kind::Float, 1, 128, 32, 32, 5e-5)] {
         let mut vs = tch::nn::VarStore::new(Device::Cpu);
         let block = ResBlock::new(vs.root(), c);
@@ -609,7 +614,7 @@ fn the_lean_residual_block_has_the_layers_function_and_gradients() {
                     );
                 } else {
                     let (d, s) = (norm(&(g - wg)), norm(wg).max(floor));
-                    assert!(d < 20.0 * tol * s, "f4 {f4}: float gradient {i} differs by {d} in norm (of {s})");
+                    assert!(d < 1e-2 * s, "f4 {f4}: float gradient {i} differs by {d} in norm (of {s})");
                 }
             }
         }
