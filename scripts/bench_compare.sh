@@ -12,9 +12,9 @@
 # reference run, so that both sides sample the same stretch of the host's drifting speed. The
 # iteration, inference and peak ratios are the best of xstereo's six against the best of the
 # reference's six for that figure (the strongest baseline), the step ratios the xstereo run just
-# before the mode in xstereo's order and the config's `train.gan_translations` and
-# `train.aux_translations` against that mode (the orders move passes between steps, so step times of
-# different orders do not compare).
+# before the mode in xstereo's order and the translations that xstereo's JSON says it ran
+# (`train.gan_translations` and `train.aux_translations`, `auto` resolved) against that mode (the
+# orders move passes between steps, so step times of different orders do not compare).
 # Prints the JSON lines, a Markdown table of ratios (xstereo / PyTorch; below 1 is faster or smaller),
 # and each adjacent pair's iteration and inference ratios with their medians.
 # Usage: scripts/bench_compare.sh [--precision fp32|bf16] [--threads N] [CONFIG WxH BATCH [ITERS] [WARMUP]]
@@ -42,7 +42,7 @@ lines=()
 for r in "${runs[@]}"; do
   read -r cfg size batch iters warm <<< "$r"
   # The last field takes the rest of the line: the reference's flags for the config's model switches.
-  read -r sw mw pool up fa aux flags < <("$py" - "$cfg" <<'PY'
+  read -r sw mw pool up flags < <("$py" - "$cfg" <<'PY'
 import sys, tomllib
 c = tomllib.load(open(sys.argv[1], "rb"))
 m, l, t = c.get("model", {}), c.get("loss", {}), c.get("train", {})
@@ -51,13 +51,9 @@ flags += ["--supervision", l.get("supervision", "nir")]
 if l.get("nir_fit", False):
     flags += ["--nir-fit", str(l.get("nir_fit_tile", 0))]
 print(m.get("stn_width", 1.0), m.get("smn_width", 1.0), l.get("pool_size", 50), m.get("stn_upsample", "transpose"),
-      t.get("gan_translations", "recompute"), t.get("aux_translations", "keep"), " ".join(flags))
+      " ".join(flags))
 PY
 )
-  idx=2
-  [[ $fa == recompute ]] && idx=3
-  [[ $fa == recompute_both ]] && idx=4
-  [[ $fa == recompute_both && $aux == recompute ]] && idx=5
   k=0
   for mode in keep recompute cut cut-fa cut-fab cut-fab-r; do
     case $mode in
@@ -77,7 +73,7 @@ PY
     pt=$("$py" -W ignore scripts/pytorch_reference.py --width "$sw" --smn-width "$mw" --pool "$pool" --upsample "$up" $flags \
          --size "$size" --batch "$batch" --iters "$iters" --warmup "$warm" --threads "$threads" $order --precision "$precision")
     echo "pytorch ($mode) $cfg $size batch $batch: $pt"
-    lines+=("$(basename "$cfg" .toml) $size b$batch	$k	$idx	$rs	$pt")
+    lines+=("$(basename "$cfg" .toml) $size b$batch	$k	$rs	$pt")
     k=$((k + 1))
   done
 done
@@ -85,14 +81,19 @@ printf '%s\n' "${lines[@]}" | "$py" -c '
 import json, sys
 runs = {}
 for line in sys.stdin:
-    name, k, same, r, p = line.rstrip("\n").split("\t")
-    runs.setdefault(name, []).append((int(k), int(same), json.loads(r), json.loads(p)))
+    name, k, r, p = line.rstrip("\n").split("\t")
+    runs.setdefault(name, []).append((int(k), json.loads(r), json.loads(p)))
+# The reference mode in the xstereo order with the translations xstereo ran (its JSON names them,
+# `auto` resolved): cut, cut-fa, cut-fab, or cut-fab-r where step 4 recomputes too.
+def same_mode(r):
+    k = {"keep": 2, "recompute": 3, "recompute_both": 4}[r["gan_translations"]]
+    return 5 if k == 4 and r["aux_translations"] == "recompute" else k
 cell = lambda x, y, unit: f"{x / y:.2f} ({x:.4g} / {y:.4g} {unit})"
 print("| size | iteration | inference | peak RSS | step d | step g | step smn | step aux |")
 print("|---|---|---|---|---|---|---|---|")
 for name, rows in runs.items():
-    xs, pt = [r for _, _, r, _ in rows], [p for _, _, _, p in rows]
-    same = rows[0][1]
+    xs, pt = [r for _, r, _ in rows], [p for _, _, p in rows]
+    same = same_mode(xs[0])
     # The iteration, inference and peak: the best of the six xstereo runs against the best of the
     # six reference runs (one per mode). Each step: the xstereo run just before the reference mode
     # in the xstereo order against that mode (orders move passes between steps).
@@ -108,8 +109,8 @@ ratio = lambda r, p, f: r[f] / p[f]
 IT, INF = "iteration_s", "infer_s"
 mid = lambda v: 0.5 * (v[(len(v) - 1) // 2] + v[len(v) // 2])
 for name, rows in runs.items():
-    its = sorted(ratio(r, p, IT) for _, _, r, p in rows)
-    infs = sorted(ratio(r, p, INF) for _, _, r, p in rows)
-    pairs = [f"{modes[k]} {ratio(r, p, IT):.2f} / {ratio(r, p, INF):.2f}" for k, _, r, p in rows]
+    its = sorted(ratio(r, p, IT) for _, r, p in rows)
+    infs = sorted(ratio(r, p, INF) for _, r, p in rows)
+    pairs = [f"{modes[k]} {ratio(r, p, IT):.2f} / {ratio(r, p, INF):.2f}" for k, r, p in rows]
     print(f"- {name}: " + ", ".join(pairs) + f"; medians {mid(its):.2f} / {mid(infs):.2f}")
 '

@@ -50,6 +50,10 @@ pub enum Supervision {
     Cross,
 }
 
+/// The largest batch x height x width x `model.stn_width` at which `auto` translations keep their
+/// graphs (`Config::keeps_graphs`): between 256x192 batch 2 and 512x384 batch 1 at the paper's widths.
+pub const KEEP_GRAPHS_PIXELS: f64 = 131072.0;
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Reuse {
@@ -57,6 +61,9 @@ pub enum Reuse {
     Keep,
     /// Make the pass without a graph, and again with one where a step trains through it.
     Recompute,
+    /// `keep` where the batch is small (`Config::keeps_graphs`), `recompute` elsewhere; resolved by
+    /// `Config::resolved` before training.
+    Auto,
 }
 
 /// Which of step 2's translations the GAN forward before step 1 makes with a graph
@@ -75,6 +82,9 @@ pub enum GanTranslations {
     /// Both made again: two more than `keep`, and in each direction of step 2 only the cycle's
     /// graph or only the translation's and the reconstruction's alive at a time.
     RecomputeBoth,
+    /// `keep` where the batch is small (`Config::keeps_graphs`), `recompute_both` elsewhere;
+    /// resolved by `Config::resolved` before training.
+    Auto,
 }
 
 impl GanTranslations {
@@ -85,6 +95,9 @@ impl GanTranslations {
             GanTranslations::Keep => true,
             GanTranslations::Recompute => !nir_view,
             GanTranslations::RecomputeBoth => false,
+            GanTranslations::Auto => {
+                panic!("train.gan_translations = \"auto\" is resolved (Config::resolved) before training")
+            }
         }
     }
 }
@@ -334,13 +347,15 @@ pub struct TrainConfig {
     /// Step 4's translations: `keep` the graph of step 3's translation pass (one STN forward; step 4
     /// then runs before step 3's backward pass) or `recompute` them in step 4 after step 3, one view
     /// at a time, each view's graph freed before the other's is built (one more STN forward, without
-    /// a graph; the paper preset's). The same function either way.
+    /// a graph), or `auto` (the paper preset's): `keep` where `Config::keeps_graphs`, else
+    /// `recompute`. The same function every way.
     pub aux_translations: Reuse,
     /// Step 2's translations: `keep` both graphs from before step 1 until their direction of step 2
     /// (both alive while step 2's A direction trains), `recompute` the NIR view's (step 1's fake VIS
     /// made without a graph, step 2's B direction translating again with one: one direction's graph
     /// alive at a time) or `recompute_both` (each direction translating again after its cycle's
-    /// graph is freed: one more STN forward still). See `GanTranslations`.
+    /// graph is freed: one more STN forward still), or `auto` (the paper preset's): `keep` where
+    /// `Config::keeps_graphs`, else `recompute_both`. See `GanTranslations`.
     pub gan_translations: GanTranslations,
     /// The translator's steps (1, 2 and 4) run on every this many full iterations (those where the
     /// SMN's step count is a multiple of it); the SMN's step 3 runs on every one. 1: all four steps
@@ -381,8 +396,8 @@ impl Default for TrainConfig {
             keep_checkpoints: 3,
             val_every: 0,
             precision: Precision::Fp32,
-            aux_translations: Reuse::Recompute,
-            gan_translations: GanTranslations::RecomputeBoth,
+            aux_translations: Reuse::Auto,
+            gan_translations: GanTranslations::Auto,
             stn_every: 1,
             dead_smn_rollbacks: 3,
             rollback_clamped: 0.99,
@@ -472,6 +487,33 @@ impl Config {
         } else {
             (self.data.width, self.data.height)
         }
+    }
+
+    /// Whether `auto` translations keep their graphs (`train.gan_translations` and
+    /// `train.aux_translations`): where batch x height x width x `model.stn_width` of the training
+    /// input is at most `KEEP_GRAPHS_PIXELS`. The kept graphs grow with the batch's pixels and the
+    /// translator's channels, while the networks, their gradients and Adam's moments (about 1.3 GB at
+    /// the paper's widths) do not, so at small inputs keeping costs a small share of the peak and
+    /// saves up to four translator passes an iteration. Measured at the paper's widths, batch 1
+    /// (README, "Speed and memory", 2026-12-24): at 256x192 keeping takes about three quarters of
+    /// the time for +9 % in peak; at 512x384 about nine tenths of the time for +38 %.
+    pub fn keeps_graphs(&self) -> bool {
+        let (w, h) = self.input_size();
+        (self.train.batch as f64) * (w * h) as f64 * self.model.stn_width <= KEEP_GRAPHS_PIXELS
+    }
+
+    /// The config with `auto` translations resolved by `keeps_graphs` (the others unchanged): what
+    /// training runs, records in its run folder and `bench` reports.
+    pub fn resolved(&self) -> Config {
+        let mut c = self.clone();
+        let keep = self.keeps_graphs();
+        if c.train.gan_translations == GanTranslations::Auto {
+            c.train.gan_translations = if keep { GanTranslations::Keep } else { GanTranslations::RecomputeBoth };
+        }
+        if c.train.aux_translations == Reuse::Auto {
+            c.train.aux_translations = if keep { Reuse::Keep } else { Reuse::Recompute };
+        }
+        c
     }
 
     /// Checks values that parse but make no sense, naming the key.

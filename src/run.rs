@@ -65,7 +65,13 @@ pub fn train(opts: TrainOptions) -> Result<PathBuf> {
     let run = &opts.run_dir;
     let dir = RunDir::new(run);
     let existing = dir.checkpoints();
-    let cfg = opts.cfg.clone();
+    // `auto` translations resolved, so that the run folder's config says what the run does.
+    let cfg = opts.cfg.resolved();
+    tracing::info!(
+        "translations: train.gan_translations = {:?}, train.aux_translations = {:?}",
+        cfg.train.gan_translations,
+        cfg.train.aux_translations
+    );
     let mut seed = opts.seed;
     let resume_from = if opts.resume {
         match existing.last() {

@@ -161,7 +161,8 @@ pub fn to_unit(x: &Tensor) -> Tensor {
 }
 
 impl Trainer {
-    /// Builds the networks (seeded) and one Adam per step.
+    /// Builds the networks (seeded) and one Adam per step; `cfg`'s `auto` translations resolved
+    /// (`Config::resolved`).
     pub fn new(cfg: &Config, device: Device, seed: u64) -> Self {
         tch::manual_seed(seed as i64);
         let nets = Networks::new(cfg, device);
@@ -177,7 +178,8 @@ impl Trainer {
         let smn_lr = Self::smn_lr_of(cfg);
         let opt_s = Adam::new("s", &nets.smn_vs, smn_lr, (t.smn_beta1, t.smn_beta2), t.adam_eps);
         Trainer {
-            cfg: cfg.clone(),
+            // `auto` translations resolved here, by the training input's size.
+            cfg: cfg.resolved(),
             device,
             nets,
             gan: gan_training,

@@ -145,3 +145,42 @@ fn set_values_parse_as_toml_or_bare_strings() {
     let e = format!("{:#}", Config::load(None, NONE, &["novalue".into()]).unwrap_err());
     assert!(e.contains("key=value"), "{e}");
 }
+
+#[test]
+fn auto_translations_keep_their_graphs_at_small_inputs_and_recompute_at_large_ones() {
+    use xstereo::config::{GanTranslations, Reuse};
+    let paper = Config::load(Some(&repo().join("configs/paper.toml")), NONE, &[]).unwrap();
+    assert_eq!((paper.train.gan_translations, paper.train.aux_translations), (GanTranslations::Auto, Reuse::Auto));
+    let at = |w: i64, h: i64, batch: usize, stn_width: f64| {
+        let mut c = paper.clone();
+        (c.data.width, c.data.height, c.train.batch, c.model.stn_width) = (w, h, batch, stn_width);
+        let r = c.resolved();
+        (r.train.gan_translations, r.train.aux_translations)
+    };
+    let (keep, lean) = ((GanTranslations::Keep, Reuse::Keep), (GanTranslations::RecomputeBoth, Reuse::Recompute));
+    // The paper's widths: 256x192 batch 1 and 2 keep, 512x384 batch 1 (the paper's size) and
+    // 256x192 batch 4 recompute; the batch's pixels times the translator's width decide.
+    assert_eq!(at(256, 192, 1, 1.0), keep);
+    assert_eq!(at(256, 192, 2, 1.0), keep);
+    assert_eq!(at(256, 192, 4, 1.0), lean);
+    assert_eq!(at(512, 384, 1, 1.0), lean);
+    assert_eq!(at(256, 192, 8, 0.125), keep);
+    assert_eq!(at(256, 192, 8, 0.5), lean);
+    // A crop is what trains: its size counts, not the images'.
+    let mut c = paper.clone();
+    (c.data.crop_width, c.data.crop_height, c.train.batch) = (256, 192, 1);
+    assert_eq!((c.resolved().train.gan_translations, c.resolved().train.aux_translations), keep);
+    // Explicit choices are left alone, and `auto` parses from TOML and --set.
+    let c = Config::load(
+        Some(&repo().join("configs/paper.toml")),
+        NONE,
+        &["train.gan_translations=recompute".into(), "train.aux_translations=keep".into()],
+    )
+    .unwrap()
+    .resolved();
+    assert_eq!((c.train.gan_translations, c.train.aux_translations), (GanTranslations::Recompute, Reuse::Keep));
+    let c = Config::load(None, NONE, &["train.aux_translations=auto".into()]).unwrap();
+    assert_eq!(c.train.aux_translations, Reuse::Auto);
+    let e = format!("{:#}", Config::load(None, NONE, &["train.gan_translations=sometimes".into()]).unwrap_err());
+    assert!(e.contains("gan_translations") || e.contains("sometimes"), "{e}");
+}

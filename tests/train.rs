@@ -699,3 +699,13 @@ fn the_curves_leave_out_what_a_rollback_superseded_and_mark_its_step() {
     );
     assert_eq!(c.markers, [(20.0, "ROLLBACK".to_string())]);
 }
+
+#[test]
+fn the_trainer_resolves_auto_translations_by_the_input_size() {
+    // tiny's 64x64 batch 2 at 1/16 width keeps both graphs; an explicit choice is kept as it is.
+    let t = Trainer::new(&tiny_with(&[]), Device::Cpu, 1);
+    assert_eq!(t.cfg.train.gan_translations, xstereo::config::GanTranslations::Keep);
+    assert_eq!(t.cfg.train.aux_translations, xstereo::config::Reuse::Keep);
+    let t = Trainer::new(&tiny_with(&["train.aux_translations=\"recompute\""]), Device::Cpu, 1);
+    assert_eq!(t.cfg.train.aux_translations, xstereo::config::Reuse::Recompute);
+}

@@ -185,6 +185,8 @@ pub fn bench_train(
         "iters": iters,
         "infer_passes": passes,
         "translator": cfg.model.translator,
+        "gan_translations": trainer.cfg.train.gan_translations,
+        "aux_translations": trainer.cfg.train.aux_translations,
         "precision": cfg.train.precision,
         "malloc": format!("{:?}", crate::device::malloc_policy()).to_lowercase(),
         "winograd": format!("{:?}", crate::models::winograd::forms()).to_lowercase(),
