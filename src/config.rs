@@ -51,8 +51,9 @@ pub enum Supervision {
 }
 
 /// The largest batch x height x width x `model.stn_width` at which `auto` translations keep their
-/// graphs (`Config::keeps_graphs`): between 256x192 batch 2 and 512x384 batch 1 at the paper's widths.
-pub const KEEP_GRAPHS_PIXELS: f64 = 131072.0;
+/// graphs (`Config::keeps_graphs`): 256x192 at batch 2 and the paper's widths (where keeping took
+/// two thirds of the time for +23 % in peak; at 384x320 batch 1 0.87-0.96 of it for +23 %).
+pub const KEEP_GRAPHS_PIXELS: f64 = 98304.0;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

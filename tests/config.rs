@@ -158,11 +158,13 @@ fn auto_translations_keep_their_graphs_at_small_inputs_and_recompute_at_large_on
         (r.train.gan_translations, r.train.aux_translations)
     };
     let (keep, lean) = ((GanTranslations::Keep, Reuse::Keep), (GanTranslations::RecomputeBoth, Reuse::Recompute));
-    // The paper's widths: 256x192 batch 1 and 2 keep, 512x384 batch 1 (the paper's size) and
-    // 256x192 batch 4 recompute; the batch's pixels times the translator's width decide.
+    // The paper's widths: 256x192 batch 1 and 2 keep (2 is the bound), 384x320 batch 1, 512x384
+    // batch 1 (the paper's size) and 256x192 batch 4 recompute; the batch's pixels times the
+    // translator's width decide.
     assert_eq!(at(256, 192, 1, 1.0), keep);
     assert_eq!(at(256, 192, 2, 1.0), keep);
     assert_eq!(at(256, 192, 4, 1.0), lean);
+    assert_eq!(at(384, 320, 1, 1.0), lean);
     assert_eq!(at(512, 384, 1, 1.0), lean);
     assert_eq!(at(256, 192, 8, 0.125), keep);
     assert_eq!(at(256, 192, 8, 0.5), lean);
