@@ -45,7 +45,7 @@ for r in "${runs[@]}"; do
   read -r sw mw pool up flags < <("$py" - "$cfg" <<'PY'
 import sys, tomllib
 c = tomllib.load(open(sys.argv[1], "rb"))
-m, l, t = c.get("model", {}), c.get("loss", {}), c.get("train", {})
+m, l = c.get("model", {}), c.get("loss", {})
 flags = [f for f, on in (("--grey-nir", m.get("grey_nir", False)), ("--colour-path", m.get("stn_colour_path", False))) if on]
 flags += ["--supervision", l.get("supervision", "nir")]
 if l.get("nir_fit", False):

@@ -493,9 +493,9 @@ impl Config {
     /// Whether `auto` translations keep their graphs (`train.gan_translations` and
     /// `train.aux_translations`): where batch x height x width x `model.stn_width` of the training
     /// input is at most `KEEP_GRAPHS_PIXELS`. The kept graphs grow with the batch's pixels and the
-    /// translator's channels, while the networks, their gradients and Adam's moments (about 1.3 GB at
-    /// the paper's widths) do not, so at small inputs keeping costs a small share of the peak and
-    /// saves up to four translator passes an iteration. Measured at the paper's widths, batch 1
+    /// translator's channels, while the networks and Adam's moments (1.25 GB resident before any step
+    /// at the paper's widths, `bench`'s `base_rss_mb`) do not, so at small inputs keeping costs a small
+    /// share of the peak and saves up to four translator passes an iteration. Measured at the paper's widths, batch 1
     /// (README, "Speed and memory", 2026-12-24): at 256x192 keeping takes about three quarters of
     /// the time for +9 % in peak; at 512x384 about nine tenths of the time for +38 %.
     pub fn keeps_graphs(&self) -> bool {

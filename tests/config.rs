@@ -184,5 +184,5 @@ fn auto_translations_keep_their_graphs_at_small_inputs_and_recompute_at_large_on
     let c = Config::load(None, NONE, &["train.aux_translations=auto".into()]).unwrap();
     assert_eq!(c.train.aux_translations, Reuse::Auto);
     let e = format!("{:#}", Config::load(None, NONE, &["train.gan_translations=sometimes".into()]).unwrap_err());
-    assert!(e.contains("gan_translations") || e.contains("sometimes"), "{e}");
+    assert!(e.contains("train.gan_translations") && e.contains("sometimes") && e.contains("auto"), "{e}");
 }
