@@ -50,6 +50,10 @@ extern "C" {
         error: *mut *mut c_char,
     ) -> i32;
     fn xs_leaky_relu_(x: Handle, slope: f64, error: *mut *mut c_char) -> i32;
+    fn xs_wino4_available() -> i32;
+    fn xs_wino4_kernels(w: Handle, flip: i32, out: *mut Handle, error: *mut *mut c_char) -> i32;
+    fn xs_wino4_conv(xp: Handle, u: Handle, bias: Handle, out: *mut Handle, error: *mut *mut c_char) -> i32;
+    fn xs_wino4_kernel_grad(g: Handle, xp: Handle, out: *mut Handle, error: *mut *mut c_char) -> i32;
     fn xs_free_error(error: *mut c_char);
 }
 
@@ -167,6 +171,50 @@ pub fn leaky_relu_(x: &mut Tensor, slope: f64) {
     // SAFETY: a live tensor, modified in place by libtorch.
     let rc = unsafe { xs_leaky_relu_(x.as_mut_ptr() as Handle, slope, &mut error) };
     check(rc, error, "leaky ReLU");
+}
+
+/// Whether this CPU runs `src/winograd4x4.cpp`'s F(4x4) kernels (AVX-512 F), asked once.
+pub fn wino4_available() -> bool {
+    static AVAILABLE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    // SAFETY: a query of the CPU's features, no arguments.
+    *AVAILABLE.get_or_init(|| unsafe { xs_wino4_available() } != 0)
+}
+
+/// F(4x4)'s transformed kernels U = G g G^T of `w` [Co, Ci, 3, 3] as [36, Co, Ci] (`winograd::kernels_4x4`'s
+/// values), or with `flip` of the kernels turned by 180 degrees and transposed ([36, Ci, Co], for the
+/// input's gradient), in `src/winograd4x4.cpp`'s kernels. No graph.
+pub fn wino4_kernels(w: &Tensor, flip: bool) -> Tensor {
+    let mut out: Handle = std::ptr::null_mut();
+    let mut error: *mut c_char = std::ptr::null_mut();
+    // SAFETY: as in `apply`; the result is a new tensor whose ownership passes to us.
+    let rc = unsafe { xs_wino4_kernels(w.as_ptr() as Handle, flip as i32, &mut out, &mut error) };
+    check(rc, error, "F(4x4) kernel transform");
+    unsafe { Tensor::from_ptr(out) }
+}
+
+/// The 3x3 convolution of the padded float input `xp` [N, Ci, H + 2, W + 2] (H, W multiples of 4) by
+/// F(4x4) with the transformed kernels `u` (`winograd::kernels_4x4`) and bias `b`, in
+/// `src/winograd4x4.cpp`'s kernels (where `wino4_available`). No graph.
+pub fn wino4_conv(xp: &Tensor, u: &Tensor, b: Option<&Tensor>) -> Tensor {
+    let mut out: Handle = std::ptr::null_mut();
+    let mut error: *mut c_char = std::ptr::null_mut();
+    let bias = b.map_or(std::ptr::null_mut(), |b| b.as_ptr() as Handle);
+    // SAFETY: as in `apply`; the result is a new tensor whose ownership passes to us.
+    let rc = unsafe { xs_wino4_conv(xp.as_ptr() as Handle, u.as_ptr() as Handle, bias, &mut out, &mut error) };
+    check(rc, error, "F(4x4) convolution");
+    unsafe { Tensor::from_ptr(out) }
+}
+
+/// The gradient of F(4x4)'s transformed kernels, transposed ([36, Ci, Co]), for the convolution of
+/// `xp` [N, Ci, H + 2, W + 2] whose output has the gradient `g` [N, Co, H, W] (Co a multiple of 32),
+/// in `src/winograd4x4.cpp`'s kernels. No graph.
+pub fn wino4_kernel_grad(g: &Tensor, xp: &Tensor) -> Tensor {
+    let mut out: Handle = std::ptr::null_mut();
+    let mut error: *mut c_char = std::ptr::null_mut();
+    // SAFETY: as in `apply`; the result is a new tensor whose ownership passes to us.
+    let rc = unsafe { xs_wino4_kernel_grad(g.as_ptr() as Handle, xp.as_ptr() as Handle, &mut out, &mut error) };
+    check(rc, error, "F(4x4) kernel gradient");
+    unsafe { Tensor::from_ptr(out) }
 }
 
 /// Panics with "`what` failed: " and the C++ side's message where a call returned non-zero.

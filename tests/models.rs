@@ -529,6 +529,68 @@ fn winograd_forms_compute_the_same_convolution_and_gradients() {
 }
 
 #[test]
+fn the_avx512_f4x4_kernels_compute_the_convolution_and_its_kernel_gradient() {
+    use xstereo::models::winograd::{
+        kernels_4x4, kernels_4x4_ops, kernels_serve, tiles_4x4_ops, tiles_4x4_with, weight_grad_4x4,
+        weight_grad_4x4_ops,
+    };
+    let f = (Kind::Float, Device::Cpu);
+    if !kernels_serve(&Tensor::zeros([1], f)) {
+        eprintln!("skipped: this CPU has no AVX-512, src/winograd4x4.cpp's kernels do not run here");
+        return;
+    }
+    tch::manual_seed(4);
+    // Batch 1 and 2, rows (Co) a multiple of 8 and not, tiles a multiple of 32 and not (the padded
+    // tiles), non-square, one tile; floats against libtorch's convolution (double precision) and the
+    // same algorithm in libtorch operations. The kernel gradient needs Co a multiple of 32.
+    for (n, ci, co, h, w) in [(1, 16, 32, 32, 16), (2, 5, 13, 8, 12), (1, 32, 64, 4, 4), (2, 24, 32, 12, 20)] {
+        let xp = Tensor::randn([n, ci, h + 2, w + 2], f);
+        let wt = Tensor::randn([co, ci, 3, 3], f) * 0.1;
+        let b = Tensor::randn([co], f);
+        let want = xp.to_kind(Kind::Double).conv2d(
+            &wt.to_kind(Kind::Double),
+            Some(&b.to_kind(Kind::Double)),
+            [1, 1],
+            [0, 0],
+            [1, 1],
+            1,
+        );
+        let scale = want.abs().max().double_value(&[]);
+        let u = kernels_4x4(&wt);
+        let su = u.abs().max().double_value(&[]);
+        assert!(max_abs_diff(&u, &kernels_4x4_ops(&wt)) < 1e-6 * su, "the kernels' transforms differ");
+        // Turned by 180 degrees and transposed (the input gradient's), in one pass.
+        let flipped = xstereo::autograd::wino4_kernels(&wt, true);
+        let want_flipped = kernels_4x4_ops(&wt.flip([2, 3]).transpose(0, 1).contiguous()).view([36, ci, co]);
+        assert!(max_abs_diff(&flipped, &want_flipped) < 1e-6 * su, "the turned kernels' transforms differ");
+        let got = tiles_4x4_with(&xp, &u, Some(&b));
+        assert_eq!(got.size(), want.size());
+        let err = max_abs_diff(&got.to_kind(Kind::Double), &want);
+        assert!(err < 2e-5 * scale, "{n}x{ci}->{co} {h}x{w}: forward differs by {err} (scale {scale})");
+        let ops = tiles_4x4_ops(&xp, &u, Some(&b));
+        assert!(max_abs_diff(&got, &ops) < 2e-5 * scale, "the kernels and the operations differ");
+        assert!(max_abs_diff(&tiles_4x4_with(&xp, &u, None), &(&got - b.view([1, co, 1, 1]))) < 1e-5 * scale);
+        if co % 32 == 0 {
+            let g = Tensor::randn([n, co, h, w], f);
+            let x64 = xp.to_kind(Kind::Double).set_requires_grad(true);
+            let w64 = wt.to_kind(Kind::Double).set_requires_grad(true);
+            let y = x64.conv2d(&w64, None::<&Tensor>, [1, 1], [0, 0], [1, 1], 1);
+            let want_w =
+                Tensor::run_backward(&[(&y * g.to_kind(Kind::Double)).sum(Kind::Double)], &[&w64], false, false)
+                    .remove(0);
+            let (gw, gb) = weight_grad_4x4(&g, &xp);
+            let (ow, _) = weight_grad_4x4_ops(&g, &xp);
+            let sw = want_w.abs().max().double_value(&[]);
+            let err = max_abs_diff(&gw.to_kind(Kind::Double), &want_w);
+            assert!(err < 2e-5 * sw, "{n}x{ci}->{co} {h}x{w}: kernel gradient differs by {err} (scale {sw})");
+            assert!(max_abs_diff(&gw, &ow) < 2e-5 * sw, "the kernels' and the operations' gradients differ");
+            let want_b = g.sum_dim_intlist([0i64, 2, 3].as_slice(), false, Kind::Float);
+            assert_eq!(max_abs_diff(&gb, &want_b), 0.0);
+        }
+    }
+}
+
+#[test]
 fn the_residual_blocks_kernel_transform_is_kept_only_for_weights_used_twice_without_a_graph() {
     use xstereo::models::winograd::{conv3x3_kept, tiles_4x4, Forms, KernelCache};
     let f = (Kind::Float, Device::Cpu);
@@ -627,11 +689,12 @@ fn the_lean_residual_block_has_the_layers_function_and_gradients() {
             assert_eq!(max_abs_diff(&block.forward(&x), if lean { &node } else { &want }), 0.0);
         }
     }
-    // Under `frozen` (AVX-512) the node's convolutions are F(4x4) from twice as many 4x4 tiles as
-    // channels on (512x384 at the paper's widths, batch 1), libtorch's below (256x192); under `on`
-    // always F(4x4).
+    // Under `frozen` (AVX-512) the node's convolutions are F(4x4) wherever src/winograd4x4.cpp's
+    // kernels run (every AVX-512 CPU), else from twice as many 4x4 tiles as channels on (512x384 at
+    // the paper's widths, batch 1), libtorch's below (256x192); under `on` always F(4x4).
     let at = |h: i64, w: i64| node_takes_4x4(&Tensor::zeros([1, 256, h, w], (Kind::Float, Device::Cpu)));
     match forms() {
+        Forms::Frozen if xstereo::autograd::wino4_available() => assert!(at(48, 64) && at(96, 128)),
         Forms::Frozen => assert!(!at(48, 64) && at(96, 128)),
         Forms::On => assert!(at(48, 64) && at(96, 128)),
         Forms::Off => assert!(!at(48, 64) && !at(96, 128)),

@@ -361,7 +361,8 @@ pub fn bench_convs(
 ) -> serde_json::Value {
     use crate::models::layers::{ch, NarrowConv};
     use crate::models::winograd::{
-        kernel_rows, kernel_rows_4, kernels_4x4, rows, rows_4, tiles, tiles_4x4, tiles_4x4_with,
+        kernel_rows, kernel_rows_4, kernels_4x4, rows, rows_4, tiles, tiles_4x4, tiles_4x4_ops, tiles_4x4_with,
+        weight_grad_4x4, weight_grad_4x4_ops,
     };
     use tch::nn::Module;
     let opts = (Kind::Float, device);
@@ -403,6 +404,15 @@ pub fn bench_convs(
         unrecorded.push(("winograd_tiles_4x4", no_graph(&|| tiles_4x4(&xp, &wt, Some(&b)))));
         let u = tch::no_grad(|| kernels_4x4(&wt));
         unrecorded.push(("winograd_tiles_4x4_kept_kernels", no_graph(&|| tiles_4x4_with(&xp, &u, Some(&b)))));
+        // The same in libtorch operations (what runs without AVX-512), and the kernels' gradient both ways.
+        unrecorded.push(("winograd_tiles_4x4_ops_kept_kernels", no_graph(&|| tiles_4x4_ops(&xp, &u, Some(&b)))));
+        let g = Tensor::randn([n, c, h / 4, w / 4], opts);
+        let xd = xp.detach();
+        unrecorded.push(("winograd_weight_grad_4x4", no_graph(&|| weight_grad_4x4(&g, &xd).0)));
+        unrecorded.push(("winograd_weight_grad_4x4_ops", no_graph(&|| weight_grad_4x4_ops(&g, &xd).0)));
+        let conv = crate::autograd::ConvGeometry::conv(1, 0);
+        unrecorded
+            .push(("libtorch_weight_grad", no_graph(&|| crate::autograd::conv_backward(&g, &xd, &wt, conv, false).1)));
     }
     // The whole residual block, as its layers for autograd and as one `LeanBlock` node.
     let vs = tch::nn::VarStore::new(device);

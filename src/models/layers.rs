@@ -413,16 +413,21 @@ fn lean_setting(var: &str) -> bool {
 }
 
 /// Whether `LeanBlock`'s convolutions take F(4x4) for the block's input `x` [N, C, H, W]: where the
-/// machine takes the forms everywhere (`Forms::On`), and under `Frozen` (AVX-512) where the block has
-/// at least twice as many 4x4 tiles as channels, N (H/4) (W/4) >= 2 C. Measured on a Zen 5 (AVX-512):
-/// at 256x192 batch 1 (192 tiles for 256 channels) libtorch's convolutions gave the iteration 0.96 of
-/// F(4x4)'s time and 0.93 of its peak; at 512x384 (768 tiles) F(4x4) kept the time it had
-/// (libtorch's there 1.12x on the pairs' median, for a peak 0.84x).
+/// machine takes the forms everywhere (`Forms::On`), and under `Frozen` (AVX-512) everywhere
+/// `src/winograd4x4.cpp`'s kernels run (`autograd::wino4_available`), else where the block has at
+/// least twice as many 4x4 tiles as channels, N (H/4) (W/4) >= 2 C. Measured on a Zen 5 (AVX-512), the
+/// block forward + backward (`bench --what convs`): with the kernels 60 against libtorch's 84 ms at
+/// 256x192 (192 tiles for 256 channels), 175 against 327 ms at 512x384. F(4x4) in libtorch
+/// operations, before the kernels: at 256x192 libtorch's convolutions gave the iteration 0.96 of its
+/// time and 0.93 of its peak; at 512x384 (768 tiles) F(4x4) kept the time it had (libtorch's there
+/// 1.12x on the pairs' median, for a peak 0.84x).
 pub fn node_takes_4x4(x: &Tensor) -> bool {
     let s = x.size();
     match winograd::forms() {
         winograd::Forms::On => true,
-        winograd::Forms::Frozen => s.len() == 4 && s[0] * (s[2] / 4) * (s[3] / 4) >= 2 * s[1],
+        winograd::Forms::Frozen => {
+            crate::autograd::wino4_available() || s.len() == 4 && s[0] * (s[2] / 4) * (s[3] / 4) >= 2 * s[1]
+        }
         winograd::Forms::Off => false,
     }
 }
@@ -475,6 +480,11 @@ fn conv_input_grad_4x4(g: &Tensor, w: &Tensor) -> Tensor {
     let (h, wd) = (s[2] + 2, s[3] + 2);
     let (eh, ew) = ((4 - h % 4) % 4, (4 - wd % 4) % 4);
     let gp = g.constant_pad_nd([2, 2 + ew, 2, 2 + eh]);
+    if winograd::kernels_serve(&gp) && winograd::suits(&gp) {
+        // The turned, transposed kernels' transform in one pass (`autograd::wino4_kernels`).
+        let u = crate::autograd::wino4_kernels(w, true);
+        return winograd::tiles_4x4_with(&gp, &u, None).narrow(2, 0, h).narrow(3, 0, wd);
+    }
     let wt = w.flip([2, 3]).transpose(0, 1);
     conv_no_graph(&gp, &wt, None, true).narrow(2, 0, h).narrow(3, 0, wd)
 }

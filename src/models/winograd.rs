@@ -28,6 +28,15 @@
 //!   written out (no graph): the residual blocks in training then take F(4x4) for the forward pass,
 //!   the input's gradient and the kernels' gradient, and keep no transformed input at all.
 //!
+//! On CPUs with AVX-512 the F(4x4) pieces (`kernels_4x4`, `tiles_4x4_with`, `weight_grad_4x4`) run in
+//! `src/winograd4x4.cpp`'s kernels (`kernels_serve`): one pass per transform and a register-blocked
+//! product over channels, where libtorch's matrix products ran at a third of oneDNN's direct
+//! convolution's rate on an AMD EPYC (Zen 5). `bench --what convs` at 256x192 (paper widths, 2
+//! threads): one residual convolution without a graph 5.4 ms with kept kernels against 10.3 ms in
+//! libtorch operations and 11.6 ms for libtorch's convolution; the kernels' gradient 9.6 against
+//! 16.4 and 13.5 ms. The `_ops` functions are the same algorithm in libtorch operations, for the
+//! other CPUs and to compare.
+//!
 //! Elsewhere (few channels, few tiles, odd sizes, CUDA, and on CPUs with AVX-512 everywhere but
 //! F(4x4): `forms`) the plain convolution is as fast or faster, or was not measured slower, and
 //! `conv3x3` takes it.
@@ -388,6 +397,16 @@ fn fits_4x4(xp: &Tensor) -> bool {
 pub fn kernels_4x4(w: &Tensor) -> Tensor {
     let s = w.size();
     let (co, ci) = (s[0], s[1]);
+    if kernels_serve(w) {
+        return crate::autograd::wino4_kernels(w, false).view([36 * co, ci, 1, 1]);
+    }
+    kernels_4x4_ops(w)
+}
+
+/// `kernels_4x4` in libtorch operations (where `kernels_serve` does not hold, and to compare).
+pub fn kernels_4x4_ops(w: &Tensor) -> Tensor {
+    let s = w.size();
+    let (co, ci) = (s[0], s[1]);
     // One product: (G (x) G) [36, 9] with every kernel flattened row by row, [9, Co Ci].
     let g = matrix(&G4, w);
     g.kron(&g).mm(&w.reshape([co * ci, 9]).tr()).view([36 * co, ci, 1, 1])
@@ -407,6 +426,20 @@ pub fn tiles_4x4(xp: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
 /// rows), and A^T m A is one product with A^T (x) A^T. Output H and W multiples of 4 (`conv3x3_kept` checks).
 /// Float error about 1e-5 of the output's scale (F(2x2)'s: 5e-7).
 pub fn tiles_4x4_with(xp: &Tensor, u: &Tensor, b: Option<&Tensor>) -> Tensor {
+    if kernels_serve(xp) {
+        return crate::autograd::wino4_conv(xp, u, b);
+    }
+    tiles_4x4_ops(xp, u, b)
+}
+
+/// Whether `src/winograd4x4.cpp`'s kernels serve F(4x4) for the padded input `xp`: a float CPU tensor
+/// on a CPU with AVX-512 (`autograd::wino4_available`).
+pub fn kernels_serve(xp: &Tensor) -> bool {
+    xp.device() == Device::Cpu && xp.kind() == Kind::Float && crate::autograd::wino4_available()
+}
+
+/// `tiles_4x4_with` in libtorch operations (where `kernels_serve` does not hold, and to compare).
+pub fn tiles_4x4_ops(xp: &Tensor, u: &Tensor, b: Option<&Tensor>) -> Tensor {
     let s = xp.size();
     let (n, ci, hp, wp) = (s[0], s[1], s[2], s[3]);
     let (h, wd) = (hp - 2, wp - 2);
@@ -432,6 +465,20 @@ pub fn tiles_4x4_with(xp: &Tensor, u: &Tensor, b: Option<&Tensor>) -> Tensor {
 /// multiplications per 4x4 outputs and channel pair instead of 144. No graph. Float error about 1e-5
 /// of the gradient's scale.
 pub fn weight_grad_4x4(g: &Tensor, xp: &Tensor) -> (Tensor, Tensor) {
+    let co = g.size()[1];
+    if kernels_serve(xp) && g.kind() == Kind::Float && co % 32 == 0 {
+        // dU^T [36, Ci, Co] from the kernels; G^T back to the taps as below.
+        let ci = xp.size()[1];
+        let dut = crate::autograd::wino4_kernel_grad(g, xp);
+        let gm = matrix(&G4, xp);
+        let dw = gm.kron(&gm).tr().mm(&dut.reshape([36, ci * co])).view([3, 3, ci, co]).permute([3, 2, 0, 1]);
+        return (dw.contiguous(), g.sum_dim_intlist([0i64, 2, 3].as_slice(), false, g.kind()));
+    }
+    weight_grad_4x4_ops(g, xp)
+}
+
+/// `weight_grad_4x4` in libtorch operations (where `kernels_serve` does not hold, and to compare).
+pub fn weight_grad_4x4_ops(g: &Tensor, xp: &Tensor) -> (Tensor, Tensor) {
     let s = xp.size();
     let (n, ci, hp, wp) = (s[0], s[1], s[2], s[3]);
     let (th, tw) = ((hp - 2) / 4, (wp - 2) / 4);
