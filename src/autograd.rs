@@ -53,6 +53,14 @@ extern "C" {
     fn xs_wino4_available() -> i32;
     fn xs_wino4_kernels(w: Handle, flip: i32, out: *mut Handle, error: *mut *mut c_char) -> i32;
     fn xs_wino4_conv(xp: Handle, u: Handle, bias: Handle, out: *mut Handle, error: *mut *mut c_char) -> i32;
+    fn xs_wino4_conv_kernels(
+        xp: Handle,
+        w: Handle,
+        flip: i32,
+        bias: Handle,
+        out: *mut Handle,
+        error: *mut *mut c_char,
+    ) -> i32;
     fn xs_wino4_kernel_grad(g: Handle, xp: Handle, out: *mut Handle, error: *mut *mut c_char) -> i32;
     fn xs_free_error(error: *mut c_char);
 }
@@ -205,9 +213,24 @@ pub fn wino4_conv(xp: &Tensor, u: &Tensor, b: Option<&Tensor>) -> Tensor {
     unsafe { Tensor::from_ptr(out) }
 }
 
-/// The gradient of F(4x4)'s transformed kernels, transposed ([36, Ci, Co]), for the convolution of
-/// `xp` [N, Ci, H + 2, W + 2] whose output has the gradient `g` [N, Co, H, W] (Co a multiple of 32),
-/// in `src/winograd4x4.cpp`'s kernels. No graph.
+/// `wino4_conv` with the kernels `w` [Co, Ci, 3, 3] themselves (with `flip`, turned by 180 degrees and
+/// transposed, as `wino4_kernels`), transformed in the kernels' own scratch memory: for passes that
+/// use them once (training's). No graph.
+pub fn wino4_conv_kernels(xp: &Tensor, w: &Tensor, flip: bool, b: Option<&Tensor>) -> Tensor {
+    let mut out: Handle = std::ptr::null_mut();
+    let mut error: *mut c_char = std::ptr::null_mut();
+    let bias = b.map_or(std::ptr::null_mut(), |b| b.as_ptr() as Handle);
+    // SAFETY: as in `apply`; the result is a new tensor whose ownership passes to us.
+    let rc = unsafe {
+        xs_wino4_conv_kernels(xp.as_ptr() as Handle, w.as_ptr() as Handle, flip as i32, bias, &mut out, &mut error)
+    };
+    check(rc, error, "F(4x4) convolution");
+    unsafe { Tensor::from_ptr(out) }
+}
+
+/// The kernels' gradient ([Co, Ci, 3, 3]) of the 3x3 convolution of `xp` [N, Ci, H + 2, W + 2] whose
+/// output has the gradient `g` [N, Co, H, W] (Co a multiple of 32), by F(4x4) in
+/// `src/winograd4x4.cpp`'s kernels. No graph.
 pub fn wino4_kernel_grad(g: &Tensor, xp: &Tensor) -> Tensor {
     let mut out: Handle = std::ptr::null_mut();
     let mut error: *mut c_char = std::ptr::null_mut();

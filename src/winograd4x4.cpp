@@ -14,13 +14,16 @@
 // - V = B^T d B of each 6x6 input tile (stride 4): [36, C, Pp], tiles contiguous.
 // - U = G g G^T of each kernel: [36, Co, Ci] (`winograd::kernels_4x4`).
 // - M = U V over channels: [36, Co, Pp]; y = A^T m A + bias: [N, Co, H, W].
-// - The kernels' gradient: A dy A^T of each 4x4 block of the output's gradient ([36, Pp, Co]) and
-//   dU^T = V dM^T over the tiles: [36, Ci, Co].
+// - The kernels' gradient: A dy A^T of each 4x4 block of the output's gradient ([36, Pp, Co]),
+//   dU^T = V dM^T over the tiles ([36, Ci, Co]) and G^T dU G back to the 3x3 taps.
+// The transforms' buffers are per-thread scratch memory mapped outside the heap (`scratch`); what
+// libtorch's allocator sees is the outputs alone, as for its own convolution.
 //
 // Tensors cross as tch's handles; failures return -1 with a malloc'd message, as in `autograd.cpp`.
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <immintrin.h>
+#include <sys/mman.h>
 
 #include <cstdint>
 #include <cstdlib>
@@ -311,10 +314,115 @@ __attribute__((target("avx512f"))) void kernel_rows(const float *w, int64_t co, 
   }
 }
 
-at::Tensor input_tiles(const at::Tensor &xp, int64_t th, int64_t tw) {
+// The calling thread's scratch buffer `slot` (0-3) of at least `count` floats, mapped from the system
+// outside the heap. The transforms' buffers (2.25x a convolution's input or output each, and the
+// kernels' transforms) live here rather than in libtorch's allocator: taken and given back a few
+// hundred times an iteration between the activations autograd keeps, they fragmented glibc's heap
+// and raised the training step's peak by 150-300 MB at 256x192 (measured); held, they cost their
+// largest size once (about 40 MB at 256x192, 100 MB at 512x384).
+struct Scratch {
+  float *data = nullptr;
+  size_t bytes = 0;
+  ~Scratch() {
+    if (data != nullptr) munmap(data, bytes);
+  }
+};
+
+float *scratch(int slot, int64_t count) {
+  thread_local Scratch buffers[4];
+  auto &b = buffers[slot];
+  size_t bytes = (size_t)count * sizeof(float);
+  if (b.bytes < bytes) {
+    if (b.data != nullptr) munmap(b.data, b.bytes);
+    void *p = mmap(nullptr, bytes, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+    if (p == MAP_FAILED) {
+      b = Scratch();
+      throw std::runtime_error("F(4x4): out of memory for a scratch buffer");
+    }
+    b.data = static_cast<float *>(p);
+    b.bytes = bytes;
+  }
+  return b.data;
+}
+
+// U [36, rows, cols] of the kernels w [Co, Ci, 3, 3] (`xs_wino4_kernels`) into u.
+void kernel_transform(const at::Tensor &w, bool flip, float *u) {
+  int64_t co = w.size(0), ci = w.size(1), rows = flip ? ci : co;
+  const float *pw = w.data_ptr<float>();
+  at::parallel_for(0, rows, 1, [&](int64_t r0, int64_t r1) { kernel_rows(pw, co, ci, flip, u, r0, r1); });
+}
+
+void check_kernels(const at::Tensor &w) {
+  check_input(w, "F(4x4) kernels");
+  if (w.size(2) != 3 || w.size(3) != 3 || w.size(1) * 9 > (int64_t)1 << 26)
+    throw std::invalid_argument("F(4x4) kernels: [Co, Ci, 3, 3] expected");
+}
+
+// G^T of F(4, 3) applied to 6 vectors: o = G^T m (3 entries), the adjoint of `g3`.
+__attribute__((target("avx512f"))) inline void gt6(const __m512 m[6], __m512 o[3]) {
+  const __m512 q4 = _mm512_set1_ps(1.0f / 4.0f), q6 = _mm512_set1_ps(1.0f / 6.0f);
+  const __m512 q12 = _mm512_set1_ps(1.0f / 12.0f), q24 = _mm512_set1_ps(1.0f / 24.0f);
+  __m512 s12 = _mm512_add_ps(m[1], m[2]), d21 = _mm512_sub_ps(m[2], m[1]);
+  __m512 s34 = _mm512_add_ps(m[3], m[4]), d34 = _mm512_sub_ps(m[3], m[4]);
+  o[0] = _mm512_fmadd_ps(q24, s34, _mm512_fnmadd_ps(q6, s12, _mm512_mul_ps(q4, m[0])));
+  o[1] = _mm512_fmadd_ps(q12, d34, _mm512_mul_ps(q6, d21));
+  o[2] = _mm512_add_ps(_mm512_mul_ps(q6, _mm512_sub_ps(s34, s12)), m[5]);
+}
+
+// Rows (input channels) c0..c1 of the kernels' gradient dw [Co, Ci, 3, 3] = G^T dU G from dU^T
+// [36, Ci, Co] (lanes: 16 output channels).
+__attribute__((target("avx512f"))) void kernel_grad_rows(const float *dut, int64_t ci, int64_t co, float *dw,
+                                                         int64_t c0, int64_t c1) {
+  for (int64_t c = c0; c < c1; c++) {
+    for (int64_t q = 0; q < co; q += 16) {
+      __mmask16 mk = lanes(co - q);
+      __m512 r[6][3];
+      for (int i = 0; i < 6; i++) {
+        __m512 m[6];
+        for (int j = 0; j < 6; j++) m[j] = _mm512_maskz_loadu_ps(mk, dut + ((i * 6 + j) * ci + c) * co + q);
+        gt6(m, r[i]);
+      }
+      for (int b = 0; b < 3; b++) {
+        __m512 m[6] = {r[0][b], r[1][b], r[2][b], r[3][b], r[4][b], r[5][b]}, o[3];
+        gt6(m, o);
+        for (int a = 0; a < 3; a++) {
+          alignas(64) float lane[16];
+          _mm512_store_ps(lane, o[a]);
+          for (int64_t l = 0; l < std::min<int64_t>(16, co - q); l++) dw[((q + l) * ci + c) * 9 + 3 * a + b] = lane[l];
+        }
+      }
+    }
+  }
+}
+
+float *input_tiles(const at::Tensor &xp, int64_t th, int64_t tw, int slot);
+
+// The convolution of xp by F(4x4) with transformed kernels pu [36, Co, Ci] and an optional bias.
+at::Tensor conv_with(const at::Tensor &xp_, const float *pu, int64_t co, tensor bias_) {
+  check_input(xp_, "F(4x4) input");
+  auto xp = xp_.contiguous();
+  int64_t n = xp.size(0), ci = xp.size(1), th = (xp.size(2) - 2) / 4, tw = (xp.size(3) - 2) / 4;
+  if ((xp.size(2) - 2) % 4 != 0 || (xp.size(3) - 2) % 4 != 0 || th < 1 || tw < 1)
+    throw std::invalid_argument("F(4x4) input: output sides must be positive multiples of 4");
+  int64_t pp = round32(n * th * tw);
+  const float *pv = input_tiles(xp, th, tw, 0);
+  float *pm = scratch(1, 36 * co * pp);
+  at::parallel_for(0, 36, 1, [&](int64_t k0, int64_t k1) {
+    for (int64_t k = k0; k < k1; k++)
+      gemm(co, pp, ci, pu + k * co * ci, ci, 1, pv + k * ci * pp, pp, pm + k * co * pp, pp);
+  });
+  at::Tensor bias;
+  if (bias_ != nullptr) bias = bias_->contiguous();
+  auto y = at::empty({n, co, 4 * th, 4 * tw}, xp.options());
+  output_transform(pm, bias.defined() ? bias.data_ptr<float>() : nullptr, n, co, th, tw, y.data_ptr<float>());
+  return y;
+}
+
+// V of xp in scratch buffer `slot`.
+float *input_tiles(const at::Tensor &xp, int64_t th, int64_t tw, int slot) {
   int64_t n = xp.size(0), c = xp.size(1);
-  auto v = at::empty({36, c, round32(n * th * tw)}, xp.options());
-  input_transform(xp.data_ptr<float>(), n, c, th, tw, v.data_ptr<float>());
+  float *v = scratch(slot, 36 * c * round32(n * th * tw));
+  input_transform(xp.data_ptr<float>(), n, c, th, tw, v);
   return v;
 }
 
@@ -329,15 +437,11 @@ int xs_wino4_available() { return __builtin_cpu_supports("avx512f") ? 1 : 0; }
 // degrees and transposed ([36, Ci, Co]: the correlation that gives a convolution's input gradient).
 int xs_wino4_kernels(tensor w_, int flip, tensor *out, char **error) {
   try {
-    check_input(*w_, "F(4x4) kernels");
+    check_kernels(*w_);
     auto w = w_->contiguous();
-    if (w.size(2) != 3 || w.size(3) != 3 || w.size(1) * 9 > (int64_t)1 << 26)
-      throw std::invalid_argument("F(4x4) kernels: [Co, Ci, 3, 3] expected");
     int64_t co = w.size(0), ci = w.size(1), rows = flip ? ci : co, cols = flip ? co : ci;
     auto u = at::empty({36, rows, cols}, w.options());
-    const float *pw = w.data_ptr<float>();
-    float *pu = u.data_ptr<float>();
-    at::parallel_for(0, rows, 1, [&](int64_t r0, int64_t r1) { kernel_rows(pw, co, ci, flip != 0, pu, r0, r1); });
+    kernel_transform(w, flip != 0, u.data_ptr<float>());
     *out = new at::Tensor(u);
     return 0;
   } catch (const std::exception &e) {
@@ -346,33 +450,15 @@ int xs_wino4_kernels(tensor w_, int flip, tensor *out, char **error) {
   }
 }
 
-// y = the 3x3 convolution of the padded input// y = the 3x3 convolution of the padded input xp [N, Ci, H + 2, W + 2] (H, W multiples of 4) by
+// y = the 3x3 convolution of the padded input xp [N, Ci, H + 2, W + 2] (H, W multiples of 4) by
 // F(4x4) with the transformed kernels u [36 Co, Ci, 1, 1] or [36, Co, Ci] and an optional bias [Co].
 int xs_wino4_conv(tensor xp_, tensor u_, tensor bias_, tensor *out, char **error) {
   try {
-    check_input(*xp_, "F(4x4) input");
-    auto xp = xp_->contiguous();
-    int64_t n = xp.size(0), ci = xp.size(1), th = (xp.size(2) - 2) / 4, tw = (xp.size(3) - 2) / 4;
-    if ((xp.size(2) - 2) % 4 != 0 || (xp.size(3) - 2) % 4 != 0 || th < 1 || tw < 1)
-      throw std::invalid_argument("F(4x4) input: output sides must be positive multiples of 4");
     auto u = u_->contiguous();
+    int64_t ci = xp_->dim() == 4 ? xp_->size(1) : 1;
     if (u.scalar_type() != at::kFloat || u.numel() % (36 * ci) != 0)
       throw std::invalid_argument("F(4x4) kernels: float [36 Co, Ci] expected");
-    int64_t co = u.numel() / (36 * ci), pp = round32(n * th * tw);
-    auto v = input_tiles(xp, th, tw);
-    auto m = at::empty({36, co, pp}, xp.options());
-    const float *pu = u.data_ptr<float>(), *pv = v.data_ptr<float>();
-    float *pm = m.data_ptr<float>();
-    at::parallel_for(0, 36, 1, [&](int64_t k0, int64_t k1) {
-      for (int64_t k = k0; k < k1; k++)
-        gemm(co, pp, ci, pu + k * co * ci, ci, 1, pv + k * ci * pp, pp, pm + k * co * pp, pp);
-    });
-    v.reset();
-    at::Tensor bias;
-    if (bias_ != nullptr) bias = bias_->contiguous();
-    auto y = at::empty({n, co, 4 * th, 4 * tw}, xp.options());
-    output_transform(pm, bias.defined() ? bias.data_ptr<float>() : nullptr, n, co, th, tw, y.data_ptr<float>());
-    *out = new at::Tensor(y);
+    *out = new at::Tensor(conv_with(*xp_, u.data_ptr<float>(), u.numel() / (36 * ci), bias_));
     return 0;
   } catch (const std::exception &e) {
     *error = copy_message(e.what());
@@ -380,8 +466,27 @@ int xs_wino4_conv(tensor xp_, tensor u_, tensor bias_, tensor *out, char **error
   }
 }
 
-// dU^T [36, Ci, Co] = the transformed kernels' gradient of the convolution of xp [N, Ci, H + 2, W + 2]
-// given its output's gradient g [N, Co, H, W] (Co a multiple of 32).
+// `xs_wino4_conv` with the kernels w [Co, Ci, 3, 3] (with `flip`, turned by 180 degrees and transposed,
+// as `xs_wino4_kernels`) transformed into scratch memory: the form for passes that use them once.
+int xs_wino4_conv_kernels(tensor xp_, tensor w_, int flip, tensor bias_, tensor *out, char **error) {
+  try {
+    check_kernels(*w_);
+    auto w = w_->contiguous();
+    int64_t rows = flip ? w.size(1) : w.size(0), cols = flip ? w.size(0) : w.size(1);
+    if (xp_->dim() != 4 || xp_->size(1) != cols) throw std::invalid_argument("F(4x4): the kernels' channels differ from the input's");
+    float *pu = scratch(3, 36 * rows * cols);
+    kernel_transform(w, flip != 0, pu);
+    *out = new at::Tensor(conv_with(*xp_, pu, rows, bias_));
+    return 0;
+  } catch (const std::exception &e) {
+    *error = copy_message(e.what());
+    return -1;
+  }
+}
+
+// dw [Co, Ci, 3, 3]: the kernels' gradient of the convolution of xp [N, Ci, H + 2, W + 2] given its
+// output's gradient g [N, Co, H, W] (Co a multiple of 32), by F(4x4): dU^T = V dM^T over the tiles, then
+// G^T dU G.
 int xs_wino4_kernel_grad(tensor g_, tensor xp_, tensor *out, char **error) {
   try {
     check_input(*xp_, "F(4x4) input");
@@ -392,19 +497,20 @@ int xs_wino4_kernel_grad(tensor g_, tensor xp_, tensor *out, char **error) {
         g.size(0) != n || co % 32 != 0)
       throw std::invalid_argument("F(4x4) kernel gradient: mismatched shapes");
     int64_t pp = round32(n * th * tw);
-    auto dm = at::empty({36, co, pp}, g.options());
-    grad_transform(g.data_ptr<float>(), n, co, th, tw, dm.data_ptr<float>());
-    auto dmt = dm.transpose(1, 2).contiguous();  // [36, Pp, Co]
-    dm.reset();
-    auto v = input_tiles(xp, th, tw);
-    auto du = at::empty({36, ci, co}, g.options());
-    const float *pv = v.data_ptr<float>(), *pd = dmt.data_ptr<float>();
-    float *pu = du.data_ptr<float>();
+    float *pdm = scratch(1, 36 * co * pp), *pd = scratch(2, 36 * pp * co);
+    grad_transform(g.data_ptr<float>(), n, co, th, tw, pdm);
+    auto opts = g.options();
+    at::from_blob(pd, {36, pp, co}, opts).copy_(at::from_blob(pdm, {36, co, pp}, opts).transpose(1, 2));
+    const float *pv = input_tiles(xp, th, tw, 0);
+    float *pu = scratch(3, 36 * ci * co);
     at::parallel_for(0, 36, 1, [&](int64_t k0, int64_t k1) {
       for (int64_t k = k0; k < k1; k++)
         gemm(ci, co, pp, pv + k * ci * pp, pp, 1, pd + k * pp * co, co, pu + k * ci * co, co);
     });
-    *out = new at::Tensor(du);
+    auto dw = at::empty({co, ci, 3, 3}, g.options());
+    float *pw = dw.data_ptr<float>();
+    at::parallel_for(0, ci, 1, [&](int64_t c0, int64_t c1) { kernel_grad_rows(pu, ci, co, pw, c0, c1); });
+    *out = new at::Tensor(dw);
     return 0;
   } catch (const std::exception &e) {
     *error = copy_message(e.what());

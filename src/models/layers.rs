@@ -465,6 +465,9 @@ fn norm_backward(g: &Tensor, y: &Tensor, rstd: &Tensor) -> Tensor {
 /// The 3x3 convolution of the padded input without a graph: F(4x4) under the machine's forms where
 /// `f4`, libtorch's otherwise.
 fn conv_no_graph(xp: &Tensor, w: &Tensor, b: Option<&Tensor>, f4: bool) -> Tensor {
+    if f4 && winograd::kernels_serve(xp) && winograd::suits(xp) && winograd::fits_4x4(xp) {
+        return crate::autograd::wino4_conv_kernels(xp, w, false, b);
+    }
     if f4 {
         winograd::conv3x3_kept(xp, w, b, winograd::forms(), None)
     } else {
@@ -481,9 +484,8 @@ fn conv_input_grad_4x4(g: &Tensor, w: &Tensor) -> Tensor {
     let (eh, ew) = ((4 - h % 4) % 4, (4 - wd % 4) % 4);
     let gp = g.constant_pad_nd([2, 2 + ew, 2, 2 + eh]);
     if winograd::kernels_serve(&gp) && winograd::suits(&gp) {
-        // The turned, transposed kernels' transform in one pass (`autograd::wino4_kernels`).
-        let u = crate::autograd::wino4_kernels(w, true);
-        return winograd::tiles_4x4_with(&gp, &u, None).narrow(2, 0, h).narrow(3, 0, wd);
+        // The turned, transposed kernels transformed in one pass (`autograd::wino4_conv_kernels`).
+        return crate::autograd::wino4_conv_kernels(&gp, w, true, None).narrow(2, 0, h).narrow(3, 0, wd);
     }
     let wt = w.flip([2, 3]).transpose(0, 1);
     conv_no_graph(&gp, &wt, None, true).narrow(2, 0, h).narrow(3, 0, wd)

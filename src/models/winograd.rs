@@ -387,7 +387,7 @@ fn matrix<const C: usize>(m: &[[f64; C]], like: &Tensor) -> Tensor {
 
 /// Whether the F(4x4, 3x3) tile form fits a padded input `xp` that `suits` the forms: output H and W
 /// multiples of 4.
-fn fits_4x4(xp: &Tensor) -> bool {
+pub fn fits_4x4(xp: &Tensor) -> bool {
     let s = xp.size();
     (s[2] - 2) % 4 == 0 && (s[3] - 2) % 4 == 0
 }
@@ -467,12 +467,8 @@ pub fn tiles_4x4_ops(xp: &Tensor, u: &Tensor, b: Option<&Tensor>) -> Tensor {
 pub fn weight_grad_4x4(g: &Tensor, xp: &Tensor) -> (Tensor, Tensor) {
     let co = g.size()[1];
     if kernels_serve(xp) && g.kind() == Kind::Float && co % 32 == 0 {
-        // dU^T [36, Ci, Co] from the kernels; G^T back to the taps as below.
-        let ci = xp.size()[1];
-        let dut = crate::autograd::wino4_kernel_grad(g, xp);
-        let gm = matrix(&G4, xp);
-        let dw = gm.kron(&gm).tr().mm(&dut.reshape([36, ci * co])).view([3, 3, ci, co]).permute([3, 2, 0, 1]);
-        return (dw.contiguous(), g.sum_dim_intlist([0i64, 2, 3].as_slice(), false, g.kind()));
+        let dw = crate::autograd::wino4_kernel_grad(g, xp);
+        return (dw, g.sum_dim_intlist([0i64, 2, 3].as_slice(), false, g.kind()));
     }
     weight_grad_4x4_ops(g, xp)
 }
