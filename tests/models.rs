@@ -570,6 +570,9 @@ fn the_avx512_f4x4_kernels_compute_the_convolution_and_its_kernel_gradient() {
         let ops = tiles_4x4_ops(&xp, &u, Some(&b));
         assert!(max_abs_diff(&got, &ops) < 2e-5 * scale, "the kernels and the operations differ");
         assert!(max_abs_diff(&tiles_4x4_with(&xp, &u, None), &(&got - b.view([1, co, 1, 1]))) < 1e-5 * scale);
+        // The kernels transformed in scratch memory (the form training's passes take).
+        let once = xstereo::autograd::wino4_conv_kernels(&xp, &wt, false, Some(&b));
+        assert!(max_abs_diff(&once, &got) < 1e-6 * scale, "the kernels transformed in scratch differ");
         if co % 32 == 0 {
             let g = Tensor::randn([n, co, h, w], f);
             let x64 = xp.to_kind(Kind::Double).set_requires_grad(true);
@@ -690,11 +693,15 @@ fn the_lean_residual_block_has_the_layers_function_and_gradients() {
         }
     }
     // Under `frozen` (AVX-512) the node's convolutions are F(4x4) wherever src/winograd4x4.cpp's
-    // kernels run (every AVX-512 CPU), else from twice as many 4x4 tiles as channels on (512x384 at
-    // the paper's widths, batch 1), libtorch's below (256x192); under `on` always F(4x4).
+    // kernels serve (float, at least 128 channels), and from twice as many 4x4 tiles as channels on
+    // (512x384 at the paper's widths, batch 1), libtorch's below (256x192, without the kernels; 32
+    // channels at 16x16 with them); under `on` always F(4x4).
     let at = |h: i64, w: i64| node_takes_4x4(&Tensor::zeros([1, 256, h, w], (Kind::Float, Device::Cpu)));
     match forms() {
-        Forms::Frozen if xstereo::autograd::wino4_available() => assert!(at(48, 64) && at(96, 128)),
+        Forms::Frozen if xstereo::autograd::wino4_available() => {
+            assert!(at(48, 64) && at(96, 128));
+            assert!(!node_takes_4x4(&Tensor::zeros([1, 32, 16, 16], (Kind::Float, Device::Cpu))));
+        }
         Forms::Frozen => assert!(!at(48, 64) && at(96, 128)),
         Forms::On => assert!(at(48, 64) && at(96, 128)),
         Forms::Off => assert!(!at(48, 64) && !at(96, 128)),

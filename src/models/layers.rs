@@ -413,9 +413,10 @@ fn lean_setting(var: &str) -> bool {
 }
 
 /// Whether `LeanBlock`'s convolutions take F(4x4) for the block's input `x` [N, C, H, W]: where the
-/// machine takes the forms everywhere (`Forms::On`), and under `Frozen` (AVX-512) everywhere
-/// `src/winograd4x4.cpp`'s kernels run (`autograd::wino4_available`), else where the block has at
-/// least twice as many 4x4 tiles as channels, N (H/4) (W/4) >= 2 C. Measured on a Zen 5 (AVX-512), the
+/// machine takes the forms everywhere (`Forms::On`), and under `Frozen` (AVX-512) wherever
+/// `src/winograd4x4.cpp`'s kernels serve the block (`winograd::kernels_serve`, and at least 128
+/// channels: `winograd::suits_size`), and where the block has at least twice as many 4x4 tiles as
+/// channels, N (H/4) (W/4) >= 2 C (the rule before the kernels, which cpu-small's narrow blocks keep). Measured on a Zen 5 (AVX-512), the
 /// block forward + backward (`bench --what convs`): with the kernels 60 against libtorch's 84 ms at
 /// 256x192 (192 tiles for 256 channels), 175 against 327 ms at 512x384. F(4x4) in libtorch
 /// operations, before the kernels: at 256x192 libtorch's convolutions gave the iteration 0.96 of its
@@ -426,7 +427,8 @@ pub fn node_takes_4x4(x: &Tensor) -> bool {
     match winograd::forms() {
         winograd::Forms::On => true,
         winograd::Forms::Frozen => {
-            crate::autograd::wino4_available() || s.len() == 4 && s[0] * (s[2] / 4) * (s[3] / 4) >= 2 * s[1]
+            (winograd::kernels_serve(x) && winograd::suits_size(x, 0))
+                || s.len() == 4 && s[0] * (s[2] / 4) * (s[3] / 4) >= 2 * s[1]
         }
         winograd::Forms::Off => false,
     }

@@ -58,7 +58,7 @@ pub fn suits(xp: &Tensor) -> bool {
 }
 
 /// `suits` for an input whose output is `pad` smaller on each axis (2: the padded input; 0: its size).
-fn suits_size(xp: &Tensor, pad: i64) -> bool {
+pub fn suits_size(xp: &Tensor, pad: i64) -> bool {
     let s = xp.size();
     if xp.device() != Device::Cpu || xp.kind() != Kind::Float || s.len() != 4 {
         return false;
