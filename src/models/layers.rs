@@ -416,9 +416,10 @@ fn lean_setting(var: &str) -> bool {
 /// machine takes the forms everywhere (`Forms::On`), and under `Frozen` (AVX-512) wherever
 /// `src/winograd4x4.cpp`'s kernels serve the block (`winograd::kernels_serve`, and at least 128
 /// channels: `winograd::suits_size`), and where the block has at least twice as many 4x4 tiles as
-/// channels, N (H/4) (W/4) >= 2 C (the rule before the kernels, which cpu-small's narrow blocks keep). Measured on a Zen 5 (AVX-512), the
-/// block forward + backward (`bench --what convs`): with the kernels 60 against libtorch's 84 ms at
-/// 256x192 (192 tiles for 256 channels), 175 against 327 ms at 512x384. F(4x4) in libtorch
+/// channels, N (H/4) (W/4) >= 2 C (the rule before the kernels, which cpu-small's narrow blocks
+/// keep). Measured on a Zen 5 (AVX-512), the block forward + backward (`bench --what convs`): with
+/// the kernels 60 against libtorch's 84 ms at 256x192 (192 tiles for 256 channels), 175 against 327
+/// ms at 512x384. F(4x4) in libtorch
 /// operations, before the kernels: at 256x192 libtorch's convolutions gave the iteration 0.96 of its
 /// time and 0.93 of its peak; at 512x384 (768 tiles) F(4x4) kept the time it had (libtorch's there
 /// 1.12x on the pairs' median, for a peak 0.84x).
