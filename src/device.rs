@@ -86,28 +86,30 @@ pub fn set_threads(threads: usize) -> usize {
 /// How the CPU allocator is set (glibc only), from `XSTEREO_MALLOC`, read once.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MallocPolicy {
-    /// Freed large buffers stay in the process heap for reuse, never handed back: the default.
+    /// Freed large buffers stay in the process heap for reuse, never handed back.
     Heap,
-    /// `Heap`, and the free memory handed back to the system at step boundaries of training
-    /// (`trim_heap`): a lower peak for slower steps (at 512x384, 4286 against 4459 MB and 44.0
-    /// against 37.2 s an iteration), for a machine where memory is what runs out.
+    /// `Heap`, and the free memory handed back to the system at step boundaries of training where
+    /// much is free (`trim_heap`): the default since 2026-12-25. At 256x192 (paper widths, batch 1)
+    /// the peak read 1971-2027 MB against 2178-2195 under `Heap`, for a few percent more time an
+    /// iteration (page faults where the next step reuses the memory); at 512x384 3048 against 3059
+    /// MB, 21.6 against 21.1 s; at cpu-small's 128x128 it does not fire.
     Trim,
     /// glibc's own defaults.
     System,
 }
 
-/// The allocator policy in force: `XSTEREO_MALLOC=heap|trim|system` (unset: `heap`; any other value
+/// The allocator policy in force: `XSTEREO_MALLOC=heap|trim|system` (unset: `trim`; any other value
 /// is named in a warning and the default taken).
 pub fn malloc_policy() -> MallocPolicy {
     static POLICY: std::sync::OnceLock<MallocPolicy> = std::sync::OnceLock::new();
     *POLICY.get_or_init(|| match std::env::var("XSTEREO_MALLOC").as_deref() {
-        Err(_) | Ok("heap") => MallocPolicy::Heap,
-        Ok("trim") => MallocPolicy::Trim,
+        Err(_) | Ok("trim") => MallocPolicy::Trim,
+        Ok("heap") => MallocPolicy::Heap,
         Ok("system") => MallocPolicy::System,
         Ok(other) => {
             // Read before logging is set up (the allocator is set before anything else).
-            eprintln!("warning: XSTEREO_MALLOC={other}: expected heap, trim or system; using heap");
-            MallocPolicy::Heap
+            eprintln!("warning: XSTEREO_MALLOC={other}: expected heap, trim or system; using trim");
+            MallocPolicy::Trim
         }
     })
 }
@@ -140,9 +142,9 @@ pub fn tune_cpu_allocator() {
     }
 }
 
-/// At a step boundary of training, under `MallocPolicy::Trim`: hands the heap's free memory back to
-/// the system (glibc's `malloc_trim(0)`, which releases every free page, not only the heap's top)
-/// where glibc counts over 768 MB free (its count includes the 256 MB the heap is grown by ahead of
+/// At a step boundary of training, under `MallocPolicy::Trim` (the default): hands the heap's free
+/// memory back to the system (glibc's `malloc_trim(0)`, which releases every free page, not only the
+/// heap's top) where glibc counts over 768 MB free (its count includes the 256 MB the heap is grown by ahead of
 /// use, not yet resident). What a step frees stays resident under `heap` and is counted again in the
 /// next step's peak wherever that step cannot reuse it in place (a buffer of another size, or one
 /// freed between live ones); trimmed, it costs a page fault when reused. Below the threshold the heap
