@@ -89,10 +89,10 @@ pub enum MallocPolicy {
     /// Freed large buffers stay in the process heap for reuse, never handed back.
     Heap,
     /// `Heap`, and the free memory handed back to the system at step boundaries of training where
-    /// much is free (`trim_heap`): the default since 2026-12-25. At 256x192 (paper widths, batch 1)
-    /// the peak read 1971-2027 MB against 2178-2195 under `Heap`, for a few percent more time an
-    /// iteration (page faults where the next step reuses the memory); at 512x384 3048 against 3059
-    /// MB, 21.6 against 21.1 s; at cpu-small's 128x128 it does not fire.
+    /// much is free in a large heap (`trim_heap`): the default since 2026-12-25. At 256x192 (paper
+    /// widths, batch 1) the peak read 1911 MB against 2178-2195 under `Heap`, within the host's
+    /// spread in time (page faults where the next step reuses the memory); at cpu-small's 128x128 it
+    /// does not fire.
     Trim,
     /// glibc's own defaults.
     System,
@@ -144,12 +144,14 @@ pub fn tune_cpu_allocator() {
 
 /// At a step boundary of training, under `MallocPolicy::Trim` (the default): hands the heap's free
 /// memory back to the system (glibc's `malloc_trim(0)`, which releases every free page, not only the
-/// heap's top) where glibc counts over 768 MB free (its count includes the 256 MB the heap is grown by ahead of
-/// use, not yet resident). What a step frees stays resident under `heap` and is counted again in the
-/// next step's peak wherever that step cannot reuse it in place (a buffer of another size, or one
-/// freed between live ones); trimmed, it costs a page fault when reused. Below the threshold the heap
-/// is left as it is: the cpu-small preset's steps leave 270-650 MB free, where trimming cost 4-65 % of
-/// an iteration in faults and saved 28-43 MB; the paper preset's at 256x192 leave 480-1270 MB.
+/// heap's top) where glibc counts over 512 MB free in a heap of at least 1 GB (its counts include
+/// the 256 MB the heap is grown by ahead of use, not yet resident). What a step frees stays resident
+/// under `heap` and is counted again in the next step's peak wherever that step cannot reuse it in
+/// place (a buffer of another size, or one freed between live ones); trimmed, it costs a page fault
+/// when reused. Smaller heaps are left as they are: the cpu-small preset's steps leave 510-530 MB free
+/// of a 651 MB heap, where trimming cost 4-65 % of an iteration in faults and saved 28-43 MB. The
+/// paper preset's at 256x192 leave 350-1070 MB of 1.3-2.0 GB, and at 750-765 MB (under the bound of
+/// 768 MB the policy had first) the next step grew the heap to a peak of 2055 MB instead of 1911.
 pub fn trim_heap() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
@@ -174,11 +176,13 @@ pub fn trim_heap() {
             fn mallinfo2() -> MallInfo2;
             fn malloc_trim(pad: usize) -> i32;
         }
-        const TRIM_ABOVE: usize = 768 << 20;
+        const TRIM_ABOVE: usize = 512 << 20;
+        const TRIM_ARENA: usize = 1 << 30;
         // SAFETY: mallinfo2 only reads the allocator's statistics; malloc_trim only hands free memory
         // back to the system.
         unsafe {
-            if mallinfo2().fordblks > TRIM_ABOVE {
+            let m = mallinfo2();
+            if m.fordblks > TRIM_ABOVE && m.arena >= TRIM_ARENA {
                 malloc_trim(0);
             }
         }

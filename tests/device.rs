@@ -27,7 +27,7 @@ fn device_names_parse_and_bad_ones_are_explained() {
 }
 
 /// The default allocator policy (`XSTEREO_MALLOC` unset: `trim`) hands a step's freed memory back at
-/// the next step boundary: 1 GB taken from the heap and freed stays resident until `trim_heap`, and
+/// the next step boundary: 1.2 GB taken from the heap and freed stays resident until `trim_heap`, and
 /// is gone after it. (Under `heap` it would stay: the 256x192 peak's 150-200 MB of it.)
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 #[test]
@@ -39,9 +39,9 @@ fn the_default_allocator_policy_hands_freed_memory_back_at_step_boundaries() {
     }
     assert_eq!(malloc_policy(), MallocPolicy::Trim);
     tune_cpu_allocator();
-    // 40 blocks of 25 MB, each written so it is resident; from the heap (tune_cpu_allocator turns
+    // 48 blocks of 25 MB, each written so it is resident; from the heap (tune_cpu_allocator turns
     // glibc's mmap of large blocks off), then freed.
-    let blocks: Vec<Vec<u8>> = (0..40).map(|i| vec![i as u8 + 1; 25 << 20]).collect();
+    let blocks: Vec<Vec<u8>> = (0..48).map(|i| vec![i as u8 + 1; 25 << 20]).collect();
     let held = rss_mb();
     assert!(blocks.iter().all(|b| b[12345] != 0));
     drop(blocks);
@@ -49,5 +49,5 @@ fn the_default_allocator_policy_hands_freed_memory_back_at_step_boundaries() {
     trim_heap();
     let trimmed = rss_mb();
     assert!(held - freed < 300.0, "the heap kept its free memory: {held:.0} MB held, {freed:.0} MB after free");
-    assert!(freed - trimmed > 700.0, "trim_heap handed back too little: {freed:.0} -> {trimmed:.0} MB");
+    assert!(freed - trimmed > 900.0, "trim_heap handed back too little: {freed:.0} -> {trimmed:.0} MB");
 }
