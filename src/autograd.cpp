@@ -90,13 +90,16 @@ struct RustFunction : public torch::autograd::Function<RustFunction> {
   }
 };
 
-char *copy_message(const char *m) {
-  char *c = (char *)malloc(strlen(m) + 1);
-  strcpy(c, m);
+}  // namespace
+
+// A malloc'd copy of an exception's message, for an FFI call's *error (the Rust side frees it); null
+// where malloc fails. Also used by src/winograd4x4.cpp.
+char *xs_copy_message(const char *m) {
+  size_t n = strlen(m) + 1;
+  char *c = static_cast<char *>(malloc(n));
+  if (c != nullptr) memcpy(c, m, n);
   return c;
 }
-
-}  // namespace
 
 extern "C" {
 
@@ -113,7 +116,7 @@ int xs_custom_apply(forward_fn fwd, backward_fn bwd, error_fn err, tensor *input
     for (int64_t i = 0; i < n_out; i++) outputs[i] = new at::Tensor(out[i]);
     return 0;
   } catch (const std::exception &e) {
-    *error = copy_message(e.what());
+    *error = xs_copy_message(e.what());
     return -1;
   }
 }
@@ -135,7 +138,7 @@ int xs_conv_backward(tensor grad_output, tensor input, tensor weight, int64_t st
     *grad_bias = new at::Tensor(std::get<2>(r));
     return 0;
   } catch (const std::exception &e) {
-    *error = copy_message(e.what());
+    *error = xs_copy_message(e.what());
     return -1;
   }
 }
@@ -155,7 +158,7 @@ int xs_instance_norm_backward(tensor grad_output, tensor y, tensor rstd, tensor 
     *grad_input = new at::Tensor(std::get<0>(r).view(y->sizes()));
     return 0;
   } catch (const std::exception &e) {
-    *error = copy_message(e.what());
+    *error = xs_copy_message(e.what());
     return -1;
   }
 }
@@ -167,7 +170,7 @@ int xs_leaky_relu_(tensor x, double slope, char **error) {
     at::leaky_relu_(*x, slope);
     return 0;
   } catch (const std::exception &e) {
-    *error = copy_message(e.what());
+    *error = xs_copy_message(e.what());
     return -1;
   }
 }

@@ -51,6 +51,7 @@ extern "C" {
     ) -> i32;
     fn xs_leaky_relu_(x: Handle, slope: f64, error: *mut *mut c_char) -> i32;
     fn xs_wino4_available() -> i32;
+    fn xs_wino4_grad_fits(co: i64) -> i32;
     fn xs_wino4_kernels(w: Handle, flip: i32, out: *mut Handle, error: *mut *mut c_char) -> i32;
     fn xs_wino4_conv(xp: Handle, u: Handle, bias: Handle, out: *mut Handle, error: *mut *mut c_char) -> i32;
     fn xs_wino4_conv_kernels(
@@ -226,6 +227,13 @@ pub fn wino4_conv_kernels(xp: &Tensor, w: &Tensor, flip: bool, b: Option<&Tensor
     };
     check(rc, error, "F(4x4) convolution");
     unsafe { Tensor::from_ptr(out) }
+}
+
+/// Whether `wino4_kernel_grad` takes an output gradient with `co` channels (the C++ side's rule: a
+/// multiple of its products' 32 columns).
+pub fn wino4_grad_fits(co: i64) -> bool {
+    // SAFETY: arithmetic on one integer.
+    unsafe { xs_wino4_grad_fits(co) != 0 }
 }
 
 /// The kernels' gradient ([Co, Ci, 3, 3]) of the 3x3 convolution of `xp` [N, Ci, H + 2, W + 2] whose

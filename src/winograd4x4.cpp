@@ -35,14 +35,14 @@
 
 typedef at::Tensor *tensor;
 
+// In src/autograd.cpp: a malloc'd copy of an exception's message for an FFI call's *error.
+char *xs_copy_message(const char *m);
+
 namespace {
 
-char *copy_message(const char *m) {
-  size_t n = std::strlen(m) + 1;
-  char *out = static_cast<char *>(std::malloc(n));
-  if (out != nullptr) std::memcpy(out, m, n);
-  return out;
-}
+// The kernels' gradient takes its products with Co as the columns of the 6 x 64 register blocks read
+// 32 at a time: Co must be a multiple of this (xs_wino4_grad_fits; elsewhere the operations form).
+constexpr int64_t kGradColumns = 32;
 
 int64_t round32(int64_t p) { return (p + 31) / 32 * 32; }
 
@@ -433,6 +433,9 @@ extern "C" {
 // Whether this CPU runs the kernels (AVX-512 F).
 int xs_wino4_available() { return __builtin_cpu_supports("avx512f") ? 1 : 0; }
 
+// Whether xs_wino4_kernel_grad takes a gradient with `co` output channels.
+int xs_wino4_grad_fits(int64_t co) { return co > 0 && co % kGradColumns == 0 ? 1 : 0; }
+
 // U [36, Co, Ci] = G g G^T of the kernels w [Co, Ci, 3, 3]; with `flip`, of the kernels turned by 180
 // degrees and transposed ([36, Ci, Co]: the correlation that gives a convolution's input gradient).
 int xs_wino4_kernels(tensor w_, int flip, tensor *out, char **error) {
@@ -445,7 +448,7 @@ int xs_wino4_kernels(tensor w_, int flip, tensor *out, char **error) {
     *out = new at::Tensor(u);
     return 0;
   } catch (const std::exception &e) {
-    *error = copy_message(e.what());
+    *error = xs_copy_message(e.what());
     return -1;
   }
 }
@@ -461,7 +464,7 @@ int xs_wino4_conv(tensor xp_, tensor u_, tensor bias_, tensor *out, char **error
     *out = new at::Tensor(conv_with(*xp_, u.data_ptr<float>(), u.numel() / (36 * ci), bias_));
     return 0;
   } catch (const std::exception &e) {
-    *error = copy_message(e.what());
+    *error = xs_copy_message(e.what());
     return -1;
   }
 }
@@ -479,7 +482,7 @@ int xs_wino4_conv_kernels(tensor xp_, tensor w_, int flip, tensor bias_, tensor 
     *out = new at::Tensor(conv_with(*xp_, pu, rows, bias_));
     return 0;
   } catch (const std::exception &e) {
-    *error = copy_message(e.what());
+    *error = xs_copy_message(e.what());
     return -1;
   }
 }
@@ -494,7 +497,7 @@ int xs_wino4_kernel_grad(tensor g_, tensor xp_, tensor *out, char **error) {
     auto xp = xp_->contiguous(), g = g_->contiguous();
     int64_t n = xp.size(0), ci = xp.size(1), co = g.size(1), th = g.size(2) / 4, tw = g.size(3) / 4;
     if (g.size(2) % 4 != 0 || g.size(3) % 4 != 0 || xp.size(2) != g.size(2) + 2 || xp.size(3) != g.size(3) + 2 ||
-        g.size(0) != n || co % 32 != 0)
+        g.size(0) != n || co % kGradColumns != 0)
       throw std::invalid_argument("F(4x4) kernel gradient: mismatched shapes");
     int64_t pp = round32(n * th * tw);
     float *pdm = scratch(1, 36 * co * pp), *pd = scratch(2, 36 * pp * co);
@@ -513,7 +516,7 @@ int xs_wino4_kernel_grad(tensor g_, tensor xp_, tensor *out, char **error) {
     *out = new at::Tensor(dw);
     return 0;
   } catch (const std::exception &e) {
-    *error = copy_message(e.what());
+    *error = xs_copy_message(e.what());
     return -1;
   }
 }

@@ -528,6 +528,47 @@ fn winograd_forms_compute_the_same_convolution_and_gradients() {
     assert_eq!(max_abs_diff(&unrecorded, &frozen), 0.0);
 }
 
+/// From 32 input channels (cpu-small's residual blocks) a 3x3 convolution without a graph takes F(4x4)
+/// in src/winograd4x4.cpp's kernels where they serve (`kernels_suit`), with the cached kernels too, and
+/// computes the convolution to float rounding; below 32 channels, and wherever a graph is recorded, it
+/// stays libtorch's, bit for bit.
+#[test]
+fn from_32_channels_a_pass_without_a_graph_takes_the_kernels() {
+    use xstereo::models::winograd::{conv3x3_kept, kernels_serve, kernels_suit, Forms, KernelCache};
+    let f = (Kind::Float, Device::Cpu);
+    if !kernels_serve(&Tensor::zeros([1], f)) {
+        eprintln!("skipped: this CPU has no AVX-512, src/winograd4x4.cpp's kernels do not run here");
+        return;
+    }
+    tch::manual_seed(5);
+    // cpu-small's blocks at inference: two views, 32 channels, 32x32 maps (padded to 34x34).
+    assert!(kernels_suit(&Tensor::zeros([2, 32, 34, 34], f)));
+    assert!(!kernels_suit(&Tensor::zeros([2, 16, 34, 34], f)));
+    assert!(!kernels_suit(&Tensor::zeros([2, 32, 34, 34], (Kind::Double, Device::Cpu))));
+    for ci in [16i64, 32, 64] {
+        let xp = Tensor::randn([2, ci, 34, 34], f);
+        let wt = Tensor::randn([32, ci, 3, 3], f) * 0.1;
+        let b = Tensor::randn([32], f);
+        let plain = xp.conv2d(&wt, Some(&b), [1, 1], [0, 0], [1, 1], 1);
+        let cache = KernelCache::default();
+        for _ in 0..3 {
+            let y = tch::no_grad(|| conv3x3_kept(&xp, &wt, Some(&b), Forms::Frozen, Some(&cache)));
+            let d = max_abs_diff(&y, &plain);
+            if ci < 32 {
+                assert_eq!(d, 0.0, "{ci} channels: not libtorch's convolution");
+            } else {
+                let scale = plain.abs().max().double_value(&[]);
+                assert!(d > 0.0 && d < 1e-5 * scale.max(1.0), "{ci} channels: F(4x4) differs by {d} (scale {scale})");
+            }
+        }
+        assert_eq!(cache.holds(), ci >= 32, "{ci} channels: the kernels kept after three passes");
+        let wg = wt.set_requires_grad(true);
+        let recorded = conv3x3_kept(&xp, &wg, Some(&b), Forms::Frozen, None);
+        assert!(recorded.requires_grad());
+        assert_eq!(max_abs_diff(&recorded, &plain), 0.0, "{ci} channels: a graph takes libtorch's");
+    }
+}
+
 #[test]
 fn the_avx512_f4x4_kernels_compute_the_convolution_and_its_kernel_gradient() {
     use xstereo::models::winograd::{

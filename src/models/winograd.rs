@@ -46,6 +46,11 @@ use tch::{Device, Kind, Tensor};
 /// Fewest input channels for which the transforms cost less than the multiplications they save.
 const MIN_CHANNELS: i64 = 128;
 
+/// Fewest input channels for which F(4x4) in `src/winograd4x4.cpp`'s kernels beats oneDNN's plain
+/// convolution in a pass without a graph (measured at cpu-small's 32-channel blocks: inference 6-8 %
+/// faster, `bench --what infer-forms`).
+const KERNELS_MIN_CHANNELS: i64 = 32;
+
 /// G of F(2, 3): the 3 kernel taps to the 4 transformed positions.
 const G: [[f32; 3]; 4] = [[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.0]];
 
@@ -59,12 +64,17 @@ pub fn suits(xp: &Tensor) -> bool {
 
 /// `suits` for an input whose output is `pad` smaller on each axis (2: the padded input; 0: its size).
 pub fn suits_size(xp: &Tensor, pad: i64) -> bool {
+    suits_channels(xp, pad, MIN_CHANNELS)
+}
+
+/// `suits_size` with `min_channels` for the bound on the input's channels.
+fn suits_channels(xp: &Tensor, pad: i64, min_channels: i64) -> bool {
     let s = xp.size();
     if xp.device() != Device::Cpu || xp.kind() != Kind::Float || s.len() != 4 {
         return false;
     }
     let (n, c, h, w) = (s[0], s[1], s[2] - pad, s[3] - pad);
-    h > 0 && w > 0 && h % 2 == 0 && w % 2 == 0 && c >= MIN_CHANNELS && n * (h / 2) * (w / 2) >= 2 * c
+    h > 0 && w > 0 && h % 2 == 0 && w % 2 == 0 && c >= min_channels && n * (h / 2) * (w / 2) >= 2 * c
 }
 
 /// Where the Winograd forms are used: nowhere, only in passes that record no graph (inference, frozen
@@ -180,16 +190,24 @@ pub fn conv3x3_with(xp: &Tensor, w: &Tensor, b: Option<&Tensor>, forms: Forms) -
 /// 4, else `rows`; otherwise, and elsewhere, the plain convolution.
 pub fn conv3x3_kept(xp: &Tensor, w: &Tensor, b: Option<&Tensor>, forms: Forms, cache: Option<&KernelCache>) -> Tensor {
     let plain = || xp.conv2d(w, b, [1, 1], [0, 0], [1, 1], 1);
-    if forms == Forms::Off || !suits(xp) {
+    if forms == Forms::Off {
+        return plain();
+    }
+    let suited = suits(xp);
+    let f4 = fits_4x4(xp) && (suited || kernels_suit(xp));
+    if !suited && !f4 {
         return plain();
     }
     let recorded = records_graph(xp, w);
-    if !recorded && fits_4x4(xp) {
+    if !recorded && f4 {
         let u = match cache {
             Some(c) => c.kernels(w),
             None => kernels_4x4(w),
         };
         return tiles_4x4_with(xp, &u, b);
+    }
+    if !suited {
+        return plain();
     }
     match (recorded, forms) {
         // F(2x2) where F(4x4) does not fit, on machines that take the forms everywhere (without
@@ -438,6 +456,14 @@ pub fn kernels_serve(xp: &Tensor) -> bool {
     xp.device() == Device::Cpu && xp.kind() == Kind::Float && crate::autograd::wino4_available()
 }
 
+/// Whether F(4x4) in the kernels suits a pass without a graph on the padded input `xp` where `suits`
+/// does not: the kernels serve, and `suits`'s rule holds from 32 input channels
+/// (`KERNELS_MIN_CHANNELS`) rather than 128 (cpu-small's residual blocks at inference and in the
+/// translations made without a graph in training).
+pub fn kernels_suit(xp: &Tensor) -> bool {
+    kernels_serve(xp) && suits_channels(xp, 2, KERNELS_MIN_CHANNELS)
+}
+
 /// `tiles_4x4_with` in libtorch operations (where `kernels_serve` does not hold, and to compare).
 pub fn tiles_4x4_ops(xp: &Tensor, u: &Tensor, b: Option<&Tensor>) -> Tensor {
     let s = xp.size();
@@ -466,7 +492,7 @@ pub fn tiles_4x4_ops(xp: &Tensor, u: &Tensor, b: Option<&Tensor>) -> Tensor {
 /// of the gradient's scale.
 pub fn weight_grad_4x4(g: &Tensor, xp: &Tensor) -> (Tensor, Tensor) {
     let co = g.size()[1];
-    if kernels_serve(xp) && g.kind() == Kind::Float && co % 32 == 0 {
+    if kernels_serve(xp) && g.kind() == Kind::Float && crate::autograd::wino4_grad_fits(co) {
         let dw = crate::autograd::wino4_kernel_grad(g, xp);
         return (dw, g.sum_dim_intlist([0i64, 2, 3].as_slice(), false, g.kind()));
     }
