@@ -35,7 +35,9 @@
 //! threads): one residual convolution without a graph 5.4 ms with kept kernels against 10.3 ms in
 //! libtorch operations and 11.6 ms for libtorch's convolution; the kernels' gradient 9.6 against
 //! 16.4 and 13.5 ms. The `_ops` functions are the same algorithm in libtorch operations, for the
-//! other CPUs and to compare.
+//! other CPUs and to compare. Where no graph is recorded the kernels take F(4x4) from 32 input
+//! channels (`kernels_suit`; the rule `suits` asks 128): cpu-small's blocks at inference, 6-8 %
+//! faster.
 //!
 //! Elsewhere (few channels, few tiles, odd sizes, CUDA, and on CPUs with AVX-512 everywhere but
 //! F(4x4): `forms`) the plain convolution is as fast or faster, or was not measured slower, and
