@@ -196,7 +196,7 @@ pub fn conv3x3_kept(xp: &Tensor, w: &Tensor, b: Option<&Tensor>, forms: Forms, c
         return plain();
     }
     let suited = suits(xp);
-    let f4 = fits_4x4(xp) && (suited || kernels_suit(xp));
+    let f4 = (suited || kernels_suit(xp)) && fits_4x4(xp);
     if !suited && !f4 {
         return plain();
     }
